@@ -7,9 +7,13 @@ the metrics (rvmodel.metrics). It writes into ``out_dir``:
 
 * ``metrics.json``: the metrics dict (AP per IoU, L2 per horizon, per-bin breakdowns, the
   evaluation and decoding configs, the checkpoint's model config, the cache and counts);
-* ``table.md``: a row like the paper's Tables I-II (AP_0.7 %, L2 in cm at 0 / 1 / 3 s), then
-  L2 at 3 s per actor- and ego-speed bin;
+* ``table.md``: a row like the paper's Tables I-II (AP_0.7 %, L2 in cm at 0 / 1 / 3 s) with
+  the zero-motion baseline of the same true positives beside it (rvmodel.metrics), then L2
+  at 1 s and 3 s per actor- and ego-speed bin, each beside its zero-motion L2;
 * ``bev/<index>.png``: BEV pictures (paper Fig. 5) of the first ``num_pictures`` samples.
+
+``measure`` is the loop itself (predict, decode, accumulate), shared by ``evaluate``, the
+held-out evaluation during training (rvmodel.learning_curve) and the fusion ablation.
 
 ``compare_runs`` merges several runs' metrics.json into one Markdown table and the Fig. 4
 style speed-bin plots (improvement over a baseline run), for the fusion ablation.
@@ -97,21 +101,73 @@ def predict(model: torch.nn.Module, cache: Any, indices: Sequence[int] | np.ndar
             progress(min(start + batch_size, len(idx)), len(idx))
 
 
-def markdown_table(rows: dict[str, dict[str, Any]], *, ap_iou: str = "0.7") -> str:
-    """Runs -> the paper's table: AP (%) and L2 (cm) at 0, 1, 3 s (mean over classes)."""
-    def fmt(v: float | None, scale: float, digits: int) -> str:
-        return "-" if v is None else f"{v * scale:.{digits}f}"
+def measure(model: torch.nn.Module, cache: Any, indices: Sequence[int] | np.ndarray, *,
+            ego_speed_mps: np.ndarray, decode_config: DecodeConfig | None = None,
+            eval_config: EvalConfig | None = None, batch_size: int = 4, device: str | torch.device = "cpu",
+            progress: Progress | None = None,
+            on_sample: Callable[[int, int, dict[str, np.ndarray], Detections], None] | None = None,
+            ) -> dict[str, Any]:
+    """Predict, decode and accumulate the metrics of ``indices`` -> MetricAccumulator.compute().
 
+    ``ego_speed_mps`` is indexed by cache index (the manifest column). ``on_sample(n, index,
+    sample, detections)`` sees every sample as it is measured (pictures)."""
+    acc = MetricAccumulator(eval_config or EvalConfig())
+    for n, (i, sample, det) in enumerate(predict(model, cache, indices, decode_config=decode_config or DecodeConfig(),
+                                                 batch_size=batch_size, device=device, progress=progress)):
+        acc.add(det_boxes=det.boxes, det_scores=det.score, det_labels=det.label, boxes=sample["boxes"],
+                box_valid=sample["box_valid"], box_class=sample["box_class"],
+                box_num_points=sample["box_num_points"], ego_speed_mps=float(ego_speed_mps[i]))
+        if on_sample is not None:
+            on_sample(n, i, sample, det)
+    return acc.compute()
+
+
+def _fmt(v: float | None, scale: float, digits: int) -> str:
+    return "-" if v is None else f"{v * scale:.{digits}f}"
+
+
+def _ratio(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def markdown_table(rows: dict[str, dict[str, Any]], *, ap_iou: str = "0.7") -> str:
+    """Runs -> the paper's table: AP (%) and L2 (cm) at 0, 1, 3 s (mean over classes), then the
+    zero-motion L2 of the same true positives at 1 and 3 s and the ratio model / zero motion."""
     lines = [
-        f"| Method | AP_{ap_iou} (%) | L2 0s (cm) | L2 1s (cm) | L2 3s (cm) | samples | GT |",
-        "|---|---|---|---|---|---|---|",
+        f"| Method | AP_{ap_iou} (%) | L2 0s (cm) | L2 1s (cm) | L2 3s (cm) | zero-motion 1s (cm) | "
+        "zero-motion 3s (cm) | L2 / zero-motion 1s | L2 / zero-motion 3s | samples | GT |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in rows.items():
         mean = m["mean"]
         l2 = mean["l2_m"]
+        zm, ratio = mean.get("l2_zero_motion_m", {}), mean.get("l2_vs_zero_motion", {})
         num_gt = sum(c["num_gt"] for c in m["classes"].values())
-        lines.append(f"| {name} | {fmt(mean['ap'].get(ap_iou), 100, 1)} | {fmt(l2.get('0'), 100, 0)} | "
-                     f"{fmt(l2.get('1'), 100, 0)} | {fmt(l2.get('3'), 100, 0)} | {m['num_samples']} | {num_gt} |")
+        lines.append(f"| {name} | {_fmt(mean['ap'].get(ap_iou), 100, 1)} | {_fmt(l2.get('0'), 100, 0)} | "
+                     f"{_fmt(l2.get('1'), 100, 0)} | {_fmt(l2.get('3'), 100, 0)} | {_fmt(zm.get('1'), 100, 0)} | "
+                     f"{_fmt(zm.get('3'), 100, 0)} | {_ratio(ratio.get('1'))} | {_ratio(ratio.get('3'))} | "
+                     f"{m['num_samples']} | {num_gt} |")
+    return "\n".join(lines) + "\n"
+
+
+def zero_motion_table(metrics: dict[str, Any], *, class_id: int = 1, keys: Sequence[str] = ("1", "3")) -> str:
+    """One run, per actor- and ego-speed bin: true positives, then L2 (cm) beside the zero-motion
+    L2 (cm) of the same true positives and their ratio, at each horizon of ``keys``."""
+    lines: list[str] = []
+    cls = metrics["classes"][str(class_id)]
+    for by, title in (("actor_speed_bins", "actor speed"), ("ego_speed_bins", "ego speed")):
+        lines.append(f"\nL2 (cm) beside the zero-motion L2 (cm) of the same true positives, by {title} (m/s)\n")
+        head = ["bin", *(f"TP {k}s | L2 {k}s | zero-motion {k}s | ratio {k}s" for k in keys)]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|---|" + "---|---|---|---|" * len(keys))
+        for b in cls[by]:
+            label = f"{b['lo']:g}+" if b["hi"] is None else f"{b['lo']:g}-{b['hi']:g}"
+            cells = [label]
+            for k in keys:
+                cells += [str(b["l2_count"].get(k, 0)), _fmt(b["l2_m"].get(k), 100, 0),
+                          _fmt(b.get("l2_zero_motion_m", {}).get(k), 100, 0),
+                          _ratio(b.get("l2_vs_zero_motion", {}).get(k))]
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -187,19 +243,17 @@ def evaluate(
     ego = cache.manifest.column("ego_speed_mps").to_numpy(zero_copy_only=False)
     out = Path(out_dir)
     (out / "bev").mkdir(parents=True, exist_ok=True)
-    acc = MetricAccumulator(ecfg)
     pictures: list[Path] = []
-    for n, (i, sample, det) in enumerate(predict(model, cache, indices, decode_config=dcfg,
-                                                 batch_size=batch_size, device=device, progress=progress)):
-        acc.add(det_boxes=det.boxes, det_scores=det.score, det_labels=det.label, boxes=sample["boxes"],
-                box_valid=sample["box_valid"], box_class=sample["box_class"],
-                box_num_points=sample["box_num_points"], ego_speed_mps=float(ego[i]))
+
+    def picture(n: int, i: int, sample: dict[str, np.ndarray], det: Detections) -> None:
         if n < num_pictures:
             xyz, _ = sweep_points(sample, -1)
             pictures.append(plot_bev(out / "bev" / f"{i:06d}.png", gt_boxes=sample["boxes"],
                                      gt_valid=sample["box_valid"], detections=det, points_xy=xyz[:, :2],
                                      title=f"sample {i}: ground truth (green), predictions (red), 1-sigma (blue)"))
-    metrics = acc.compute()
+
+    metrics = measure(model, cache, indices, ego_speed_mps=ego, decode_config=dcfg, eval_config=ecfg,
+                      batch_size=batch_size, device=device, progress=progress, on_sample=picture)
     metrics.update(
         name=name or _run_name(checkpoint),
         cache=str(cache_url), checkpoint=str(checkpoint), splits=list(splits), variants=list(variants),
@@ -209,10 +263,10 @@ def evaluate(
     )
     _write_text(out / METRICS_NAME, json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     runs = {metrics["name"]: metrics}
-    _write_text(out / TABLE_NAME, markdown_table(runs) + improvement_table(runs, metrics["name"]))
+    _write_text(out / TABLE_NAME, markdown_table(runs) + zero_motion_table(metrics, class_id=ecfg.classes[0]))
     c = metrics["mean"]
-    log.info("eval: %d samples, AP_0.7 %s, L2 (m) %s -> %s", metrics["num_samples"], c["ap"].get("0.7"),
-             c["l2_m"], out)
+    log.info("eval: %d samples, AP_0.7 %s, L2 (m) %s, zero-motion L2 (m) %s -> %s", metrics["num_samples"],
+             c["ap"].get("0.7"), c["l2_m"], c["l2_zero_motion_m"], out)
     return EvalResult(out, metrics, tuple(pictures))
 
 

@@ -23,6 +23,14 @@ L2 at horizon h: over the true positives matched at IoU >= ``l2_iou`` at t = 0, 
 Euclidean distance between predicted and ground-truth BEV centers at step h / 0.5 s,
 wherever the ground truth is valid at that step; the mean is reported in metres.
 
+Zero-motion baseline, beside every L2 (``l2_zero_motion_m``): the same true positives, at
+the same steps, with their predicted t = 0 centre held still (the detection's own t = 0
+error included, so the ratio measures only the forecast); ``l2_vs_zero_motion`` = model
+L2 / zero-motion L2 (< 1: the forecast beats holding still; 1 at t = 0 by construction).
+``gt_motion_m``: the mean ground-truth displacement from t = 0 over the same true positives
+and steps, i.e. the zero-motion L2 of a perfect detector. An object moving at 10 m/s has a
+zero-motion L2 of 30 m at 3 s under a perfect detector.
+
 Actor speed of a ground truth: |c_j - c_0| / (0.5 s * j) with j the last valid future
 step (the net displacement over the valid future divided by its duration); undefined
 (NaN, left out of actor-speed bins) when no future step is valid. Ego speed is the
@@ -276,6 +284,8 @@ class _ClassRecords:
     det_ego: list[NDArray[np.float64]] = field(default_factory=list)
     gt_ego: list[NDArray[np.float64]] = field(default_factory=list)  # one entry per counted GT
     l2_err: list[NDArray[np.float64]] = field(default_factory=list)  # (TP, T+1), NaN invalid
+    l2_zero: list[NDArray[np.float64]] = field(default_factory=list)  # (TP, T+1) zero-motion error
+    l2_motion: list[NDArray[np.float64]] = field(default_factory=list)  # (TP, T+1) GT displacement
     l2_actor: list[NDArray[np.float64]] = field(default_factory=list)
     l2_ego: list[NDArray[np.float64]] = field(default_factory=list)
 
@@ -324,6 +334,10 @@ class MetricAccumulator:
             g = matched[tp]
             err = np.hypot(*np.moveaxis(d_boxes[tp, :, :2] - g_bev[g, :, :2], -1, 0))  # (TP, T+1)
             rec.l2_err.append(np.where(g_valid[g], err, np.nan))
+            zero = np.hypot(*np.moveaxis(d_boxes[tp, :1, :2] - g_bev[g, :, :2], -1, 0))  # t = 0 held still
+            motion = np.hypot(*np.moveaxis(g_bev[g, :1, :2] - g_bev[g, :, :2], -1, 0))
+            rec.l2_zero.append(np.where(g_valid[g], zero, np.nan))
+            rec.l2_motion.append(np.where(g_valid[g], motion, np.nan))
             rec.l2_actor.append(speed_all[gm][g])
             rec.l2_ego.append(np.full(len(tp), ego_speed_mps))
 
@@ -336,13 +350,21 @@ class MetricAccumulator:
             l2[f"{h:g}"] = float(col[ok].mean()) if ok.any() else None
         return l2, n
 
+    def _l2_entry(self, err: NDArray[np.float64], zero: NDArray[np.float64],
+                  motion: NDArray[np.float64]) -> dict[str, Any]:
+        """L2 per horizon of one set of true positives, with the zero-motion baseline beside it."""
+        l2, n = self._l2(err)
+        zm, _ = self._l2(zero)
+        return {"l2_m": l2, "l2_count": n, "l2_zero_motion_m": zm, "l2_vs_zero_motion": _ratios(l2, zm),
+                "gt_motion_m": self._l2(motion)[0]}
+
     def compute(self) -> dict[str, Any]:
         cfg = self.config
         classes: dict[str, Any] = {}
         for c, rec in self._rec.items():
             cat = lambda xs, w=None: np.concatenate(xs) if xs else np.zeros((0,) if w is None else (0, w))  # noqa: E731
             det_ego, gt_ego = cat(rec.det_ego), cat(rec.gt_ego)
-            err = cat(rec.l2_err, 7)
+            err, zero, motion = cat(rec.l2_err, 7), cat(rec.l2_zero, 7), cat(rec.l2_motion, 7)
             actor, ego = cat(rec.l2_actor), cat(rec.l2_ego)
             res: dict[str, Any] = {"num_gt": len(gt_ego), "num_det": len(det_ego), "ap": {}}
             scores = {t: cat(rec.scores[t]) for t in cfg.ap_ious}
@@ -350,7 +372,7 @@ class MetricAccumulator:
             for t in cfg.ap_ious:
                 keep = tps[t] >= 0
                 res["ap"][f"{t:g}"] = _none_if_nan(average_precision(scores[t][keep], tps[t][keep] == 1, len(gt_ego)))
-            res["l2_m"], res["l2_count"] = self._l2(err)
+            res.update(self._l2_entry(err, zero, motion))
             res["ego_speed_bins"] = []
             edges = cfg.ego_speed_bins_mps
             db, gb, lb = bin_index(det_ego, edges), bin_index(gt_ego, edges), bin_index(ego, edges)
@@ -362,14 +384,14 @@ class MetricAccumulator:
                     keep = (tps[t] >= 0) & (db == k)
                     entry["ap"][f"{t:g}"] = _none_if_nan(
                         average_precision(scores[t][keep], tps[t][keep] == 1, entry["num_gt"]))
-                entry["l2_m"], entry["l2_count"] = self._l2(err[lb == k])
+                entry.update(self._l2_entry(err[lb == k], zero[lb == k], motion[lb == k]))
                 res["ego_speed_bins"].append(entry)
             res["actor_speed_bins"] = []
             edges = cfg.actor_speed_bins_mps
             ab = bin_index(actor, edges)
             for k in range(len(edges) - 1):
                 entry = _bin_entry(edges, k)
-                entry["l2_m"], entry["l2_count"] = self._l2(err[ab == k])
+                entry.update(self._l2_entry(err[ab == k], zero[ab == k], motion[ab == k]))
                 res["actor_speed_bins"].append(entry)
             classes[str(c)] = res
         return {"num_samples": self.num_samples, "config": cfg.to_dict(), "classes": classes,
@@ -378,6 +400,15 @@ class MetricAccumulator:
 
 def _none_if_nan(v: float) -> float | None:
     return None if math.isnan(v) else v
+
+
+def _ratios(num: dict[str, float | None], den: dict[str, float | None]) -> dict[str, float | None]:
+    """num / den per key; None where either is missing or den is 0."""
+    out: dict[str, float | None] = {}
+    for k, a in num.items():
+        b = den.get(k)
+        out[k] = None if a is None or b is None or b == 0 else a / b
+    return out
 
 
 def _bin_entry(edges: tuple[float, ...], k: int) -> dict[str, Any]:
@@ -391,10 +422,11 @@ def _mean_over_classes(classes: dict[str, Any]) -> dict[str, Any]:
         return float(np.mean(v)) if v else None
 
     first = next(iter(classes.values()))
-    return {
-        "ap": {t: mean([c["ap"][t] for c in classes.values()]) for t in first["ap"]},
-        "l2_m": {h: mean([c["l2_m"][h] for c in classes.values()]) for h in first["l2_m"]},
-    }
+    out: dict[str, Any] = {"ap": {t: mean([c["ap"][t] for c in classes.values()]) for t in first["ap"]}}
+    for key in ("l2_m", "l2_zero_motion_m", "gt_motion_m"):
+        out[key] = {h: mean([c[key][h] for c in classes.values()]) for h in first[key]}
+    out["l2_vs_zero_motion"] = _ratios(out["l2_m"], out["l2_zero_motion_m"])
+    return out
 
 
 # ------------------------------------------------------------------ run-vs-run change

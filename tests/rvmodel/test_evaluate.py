@@ -132,7 +132,11 @@ def test_evaluate_end_to_end_on_a_tiny_cache(tiny_eval_run, tmp_path) -> None:
     assert m["classes"]["1"]["num_det"] > 0
     assert m["name"] == "run"
     assert m["model"]["encoder_channels"] == 8
-    assert (tmp_path / "eval" / "table.md").read_text().startswith("| Method | AP_0.7 (%)")
+    table = (tmp_path / "eval" / "table.md").read_text()
+    assert table.startswith("| Method | AP_0.7 (%)")
+    assert "zero-motion 3s (cm)" in table
+    assert "by actor speed" in table
+    assert set(m["mean"]["l2_zero_motion_m"]) == {"0", "1", "3"}
     assert len(res.pictures) == 2
     assert all(p.stat().st_size > 10_000 for p in res.pictures)
     with pytest.raises(ConfigError, match=r"splits \['train', 'val'\]"):
