@@ -23,9 +23,18 @@ import numcodecs.blosc as _blosc
 import numpy as np
 from numcodecs.zstd import Zstd as _Zstd
 
+from rvdata.cache.limits import (
+    MAX_BOX_ID_BYTES,
+    MAX_OBJECTS,
+    MAX_PART_SAMPLES,
+    MAX_SAMPLES_PER_SHARD,
+    blosc_sizes,
+    zstd_bound,
+    zstd_content_size,
+)
 from rvdata.contract import KEY_BY_NAME
 from rvdata.derive import OPTIONAL_STORED_KEYS, STORED_KEYS
-from rvdata.errors import ConfigError, SchemaError
+from rvdata.errors import ConfigError, CorruptionError, SchemaError
 
 EMPTY_CHUNK = 2**64 - 1  # offset and nbytes of an inner chunk that was never written
 INDEX_ENTRY_BYTES = 16
@@ -176,6 +185,8 @@ def zarr_serializer(a: StoredArray, chunk_shape: tuple[int, ...]) -> Any:
 
 # ----------------------------------------------------------------------------- fast decode
 
+_DTYPES = ("float32", "float64", "int32", "int64", "uint8", "bool", "string")
+
 
 @dataclass(frozen=True)
 class ChunkLayout:
@@ -186,48 +197,113 @@ class ChunkLayout:
     shape: tuple[int, ...]  # full array shape (N, ...)
     inner: tuple[int, ...]  # inner chunk shape (1, ...)
     samples_per_shard: int
-    compressor: str  # "blosc" | "zstd" | "none"
+    compressor: str  # "blosc" | "zstd"
     fill_value: Any
 
     @property
     def index_bytes(self) -> int:
         return self.samples_per_shard * INDEX_ENTRY_BYTES + 4
 
+    @property
+    def items(self) -> int:
+        return int(np.prod(self.inner[1:], dtype=np.int64))
+
+    @property
+    def raw_nbytes(self) -> int:
+        """Decoded bytes of one chunk (strings: the most the format allows)."""
+        if self.dtype == object:
+            return 4 + self.items * (4 + MAX_BOX_ID_BYTES)
+        return self.items * self.dtype.itemsize
+
+    @property
+    def max_chunk_bytes(self) -> int:
+        """The largest a stored inner chunk (compressed + crc32c) of this array can be."""
+        n = self.raw_nbytes
+        return (zstd_bound(n) if self.compressor == "zstd" else n + 16) + 4
+
     def shard_key(self, shard: int) -> str:
         return "c/" + "/".join([str(shard)] + ["0"] * (len(self.shape) - 1))
 
 
+def _int_tuple(v: Any, what: str, where: str) -> tuple[int, ...]:
+    if not isinstance(v, list) or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
+                                          for x in v):
+        raise SchemaError(f"{where}: {what} {v!r} is not a list of non-negative integers")
+    return tuple(v)
+
+
 def layout_from_metadata(name: str, meta: dict[str, Any], where: str = "") -> ChunkLayout:
-    """Parse an array's zarr.json; SchemaError if it is not the layout the fast path reads."""
+    """Parse an array's zarr.json; SchemaError if it is not the layout the fast path reads.
+
+    Every size is bounded here (limits.py), before anything is read or allocated with it.
+    """
     where = f"{where or 'array'} {name!r}"
     try:
+        if meta.get("zarr_format") != 3 or meta.get("node_type") != "array":
+            raise SchemaError(f"{where}: not a Zarr v3 array (zarr_format {meta.get('zarr_format')!r}, "
+                              f"node_type {meta.get('node_type')!r})")
         codecs = meta["codecs"]
         if len(codecs) != 1 or codecs[0]["name"] != "sharding_indexed":
             raise SchemaError(f"{where}: expected one sharding_indexed codec")
         cfg = codecs[0]["configuration"]
-        inner = tuple(int(x) for x in cfg["chunk_shape"])
-        shard = tuple(int(x) for x in meta["chunk_grid"]["configuration"]["chunk_shape"])
+        shape = _int_tuple(meta["shape"], "shape", where)
+        inner = _int_tuple(cfg["chunk_shape"], "inner chunk_shape", where)
+        shard = _int_tuple(meta["chunk_grid"]["configuration"]["chunk_shape"], "shard chunk_shape", where)
+        if meta["chunk_grid"].get("name") != "regular":
+            raise SchemaError(f"{where}: expected a regular chunk grid")
         names = [c["name"] for c in cfg["codecs"]]
         if cfg.get("index_location", "end") != "start":
             raise SchemaError(f"{where}: expected index_location 'start'")
         if [c["name"] for c in cfg["index_codecs"]] != ["bytes", "crc32c"]:
             raise SchemaError(f"{where}: expected index codecs bytes + crc32c")
+        if cfg["index_codecs"][0].get("configuration", {}).get("endian", "little") != "little":
+            raise SchemaError(f"{where}: expected a little-endian shard index")
         if len(names) != 3 or names[0] not in ("bytes", "vlen-utf8") or names[2] != "crc32c":
             raise SchemaError(f"{where}: expected inner codecs bytes|vlen-utf8, compressor, crc32c; got {names}")
         if names[0] == "bytes" and cfg["codecs"][0].get("configuration", {}).get("endian", "little") != "little":
             raise SchemaError(f"{where}: expected little-endian bytes")
         if names[1] not in ("blosc", "zstd"):
             raise SchemaError(f"{where}: unsupported compressor {names[1]!r}")
-        if inner[0] != 1 or inner[1:] != shard[1:]:
-            raise SchemaError(f"{where}: expected one sample per inner chunk, got {inner} in shards {shard}")
+        if not (len(shape) == len(inner) == len(shard) >= 1):
+            raise SchemaError(f"{where}: shape {shape}, shards {shard} and inner chunks {inner} "
+                              "differ in rank")
+        if inner[0] != 1 or inner[1:] != shard[1:] or shard[1:] != shape[1:]:
+            raise SchemaError(f"{where}: expected one sample per inner chunk and one shard across "
+                              f"the sample axis, got inner {inner} in shards {shard} of {shape}")
+        if not 1 <= shard[0] <= MAX_SAMPLES_PER_SHARD:
+            raise SchemaError(f"{where}: {shard[0]} samples per shard, expected 1..{MAX_SAMPLES_PER_SHARD}")
+        if shape[0] > MAX_PART_SAMPLES:
+            raise SchemaError(f"{where}: {shape[0]} samples, more than {MAX_PART_SAMPLES}")
         dtype_name = meta["data_type"]
+        if dtype_name not in _DTYPES:
+            raise SchemaError(f"{where}: data_type {dtype_name!r}, expected one of {list(_DTYPES)}")
+        if (dtype_name == "string") != (names[0] == "vlen-utf8"):
+            raise SchemaError(f"{where}: data_type {dtype_name!r} with inner codec {names[0]!r}")
         dtype = np.dtype(object) if dtype_name == "string" else np.dtype(dtype_name)
         return ChunkLayout(
-            name=name, dtype=dtype, shape=tuple(int(x) for x in meta["shape"]), inner=inner,
+            name=name, dtype=dtype, shape=shape, inner=inner,
             samples_per_shard=shard[0], compressor=names[1], fill_value=meta.get("fill_value"),
         )
-    except (KeyError, TypeError, ValueError, IndexError) as e:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
         raise SchemaError(f"{where}: unreadable zarr.json ({type(e).__name__}: {e})") from None
+
+
+def layout_problems(lay: ChunkLayout, *, n: int, K: int, H: int, W: int) -> list[str]:
+    """What is wrong with an array's layout against the spec's shapes and its part (n samples)."""
+    a = STORED_BY_NAME.get(lay.name)
+    if a is None:
+        return [f"array {lay.name!r} is unknown to this reader"]
+    out = []
+    if lay.dtype != a.numpy_dtype:
+        out.append(f"array {lay.name!r}: dtype {lay.dtype}, expected {a.dtype}")
+    m = lay.shape[1] if a.per_object and len(lay.shape) > 1 else 0
+    if a.per_object and not 1 <= m <= MAX_OBJECTS:
+        out.append(f"array {lay.name!r}: {m} object rows, expected 1..{MAX_OBJECTS}")
+        return out
+    want = (n, *stored_shape(a, K=K, H=H, W=W, M=m))
+    if lay.shape != want:
+        out.append(f"array {lay.name!r}: shape {lay.shape}, expected {want}")
+    return out
 
 
 def parse_shard_index(raw: bytes, layout: ChunkLayout) -> np.ndarray | None:
@@ -235,6 +311,18 @@ def parse_shard_index(raw: bytes, layout: ChunkLayout) -> np.ndarray | None:
     if len(raw) != layout.index_bytes or not crc_ok(raw):
         return None
     return np.frombuffer(raw, dtype="<u8", count=2 * layout.samples_per_shard).reshape(-1, 2)
+
+
+def entry_problem(off: int, nbytes: int, layout: ChunkLayout, file_size: int | None = None) -> str | None:
+    """What is wrong with a shard index entry (offset, nbytes) of a listed sample; None if fine."""
+    if off == EMPTY_CHUNK and nbytes == EMPTY_CHUNK:
+        return "was never written (empty shard index entry)"
+    if nbytes < 5 or nbytes > layout.max_chunk_bytes:
+        return f"claims {nbytes} bytes, outside 5..{layout.max_chunk_bytes} for this array"
+    if off < layout.index_bytes or off + nbytes > (file_size if file_size is not None else 2**62):
+        where = f"the {file_size}-byte shard file" if file_size is not None else "its shard file"
+        return f"lies outside {where} (offset {off}, {nbytes} bytes)"
+    return None
 
 
 def crc_ok(data: bytes | memoryview) -> bool:
@@ -247,48 +335,78 @@ def crc_ok(data: bytes | memoryview) -> bool:
 _ZSTD = _Zstd()
 
 
-def decode_chunk(data: bytes | memoryview, layout: ChunkLayout, out: np.ndarray | None = None) -> np.ndarray | None:
-    """One inner chunk -> an array of shape inner[1:], or None if the crc32c fails.
+def decode_chunk(data: bytes | memoryview, layout: ChunkLayout, out: np.ndarray | None = None) -> np.ndarray:
+    """One inner chunk -> an array of shape inner[1:]; CorruptionError saying what is wrong.
 
+    The crc32c is checked first; then the compressor's header must declare exactly the
+    chunk's size (strings: at most the format's bound) before anything is decompressed.
     ``out`` (C-contiguous, right dtype and shape) receives the data without a copy.
     """
     if not crc_ok(data):
-        return None
+        raise CorruptionError("fails its crc32c checksum")
     payload = memoryview(data)[:-4]
     shape = layout.inner[1:]
-    if layout.dtype == object:
-        raw = _ZSTD.decode(payload) if layout.compressor == "zstd" else _blosc.decompress(payload)
-        return decode_vlen_utf8(bytes(raw), shape)
-    if out is None:
-        out = np.empty(shape, dtype=layout.dtype)
-    if layout.compressor == "blosc":
-        _blosc.decompress(payload, out)
+    want = layout.raw_nbytes
+    if layout.compressor == "zstd":
+        size = zstd_content_size(payload)
     else:
-        _ZSTD.decode(payload, out=out)
-    return out
-
-
-def fill_chunk(layout: ChunkLayout, out: np.ndarray | None = None) -> np.ndarray:
-    """The array an unwritten (all fill value) inner chunk stands for."""
-    shape = layout.inner[1:]
-    if layout.dtype == object:
-        return np.full(shape, layout.fill_value or "", dtype=object)
-    if out is None:
-        out = np.empty(shape, dtype=layout.dtype)
-    out[...] = layout.fill_value if layout.fill_value is not None else 0
-    return out
+        sizes = blosc_sizes(payload)
+        size = sizes[0] if sizes is not None and sizes[1] == len(payload) else None
+    if size is None:
+        raise CorruptionError(f"{layout.compressor} header does not declare its content size")
+    if (size > want) if layout.dtype == object else (size != want):
+        raise CorruptionError(f"{layout.compressor} header declares {size} bytes, expected "
+                              f"{'at most ' if layout.dtype == object else ''}{want}")
+    try:
+        if layout.dtype == object:
+            raw = _ZSTD.decode(payload) if layout.compressor == "zstd" else _blosc.decompress(payload)
+            if len(raw) != size:
+                raise CorruptionError(f"decompressed to {len(raw)} bytes, header says {size}")
+            return decode_vlen_utf8(bytes(raw), shape)
+        if out is None:
+            out = np.empty(shape, dtype=layout.dtype)
+        elif out.shape != shape or out.dtype != layout.dtype or not out.flags.c_contiguous:
+            raise CorruptionError(f"does not match the array's shape {shape}")
+        if layout.compressor == "blosc":
+            _blosc.decompress(payload, out)
+        else:
+            _ZSTD.decode(payload, out=out)
+        return out
+    except CorruptionError:
+        raise
+    except (RuntimeError, ValueError, TypeError, MemoryError) as e:
+        raise CorruptionError(f"does not decompress ({type(e).__name__}: {e})") from None
 
 
 def decode_vlen_utf8(raw: bytes, shape: tuple[int, ...]) -> np.ndarray:
-    """numcodecs vlen-utf8: uint32 count, then per item uint32 length + utf-8 bytes."""
+    """numcodecs vlen-utf8: uint32 count, then per item uint32 length + utf-8 bytes.
+
+    The count must be exactly the chunk's item count and every length must fit in what is
+    left (and in MAX_BOX_ID_BYTES), checked before anything is allocated for it.
+    """
+    want = int(np.prod(shape, dtype=np.int64))
+    if len(raw) < 4:
+        raise CorruptionError(f"vlen-utf8 chunk of {len(raw)} bytes has no item count")
     n = int.from_bytes(raw[:4], "little")
+    if n != want:
+        raise CorruptionError(f"vlen-utf8 chunk claims {n} strings, the array's chunk holds {want}")
     items = []
     pos = 4
-    for _ in range(n):
+    for i in range(n):
+        if pos + 4 > len(raw):
+            raise CorruptionError(f"vlen-utf8 chunk ends inside the length of string {i}")
         ln = int.from_bytes(raw[pos : pos + 4], "little")
         pos += 4
-        items.append(raw[pos : pos + ln].decode("utf-8"))
+        if ln > MAX_BOX_ID_BYTES or pos + ln > len(raw):
+            raise CorruptionError(f"vlen-utf8 string {i} claims {ln} bytes, {len(raw) - pos} left "
+                                  f"(at most {MAX_BOX_ID_BYTES})")
+        try:
+            items.append(raw[pos : pos + ln].decode("utf-8"))
+        except UnicodeDecodeError as e:
+            raise CorruptionError(f"vlen-utf8 string {i} is not UTF-8 ({e})") from None
         pos += ln
+    if pos != len(raw):
+        raise CorruptionError(f"vlen-utf8 chunk has {len(raw) - pos} bytes after its last string")
     arr = np.empty(n, dtype=object)
     arr[:] = items
     return arr.reshape(shape)

@@ -15,6 +15,7 @@ path serves every fsspec URL.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import uuid
@@ -23,7 +24,8 @@ from typing import Any
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
-from rvdata.errors import ConfigError
+from rvdata.cache.limits import GROUP_RE, MAX_JSON_BYTES
+from rvdata.errors import ConfigError, SchemaError
 
 METADATA_NAME = "rvcache.json"
 MANIFEST_NAME = "manifest.parquet"
@@ -69,7 +71,60 @@ def is_local(fs: Any) -> bool:
 
 
 def join(root: str, rel: str) -> str:
+    """``root/rel`` for a ``rel`` this package made; paths read from a cache go through
+    ``resolve`` (containment) instead."""
     return f"{root.rstrip('/')}/{rel}"
+
+
+def resolve(root: str, rel: Any, where: str) -> str:
+    """``root/rel`` for a relative path read from a cache; SchemaError unless it stays inside.
+
+    Refused: non-strings, absolute paths, URLs, backslashes, NUL, empty, '.' or '..'
+    components. (Local disk: ``check_inside`` also resolves symbolic links.)
+    """
+    parts = rel.split("/") if isinstance(rel, str) else []
+    if (not isinstance(rel, str) or not rel or rel.startswith("/") or "\\" in rel or "\x00" in rel
+            or ":" in rel or any(p in ("", ".", "..") for p in parts)):
+        raise SchemaError(f"{where}: path {rel!r} does not stay inside the cache root")
+    return join(root, rel)
+
+
+def check_group_path(group: Any, part: Any, where: str) -> str:
+    """The attempt of a group path ``parts/<part>.<attempt>.zarr`` naming ``part``; SchemaError else."""
+    m = GROUP_RE.match(group) if isinstance(group, str) else None
+    if m is None or m.group("part") != part:
+        raise SchemaError(f"{where}: part path {group!r} is not parts/<part>.<attempt>.zarr for part "
+                          f"{part!r} (12 hex digits of attempt), or leaves the cache root")
+    return m.group("attempt")
+
+
+def check_inside(fs: Any, root: str, path: str, where: str) -> None:
+    """Local disk: SchemaError if ``path`` resolves (symbolic links followed) outside ``root``."""
+    if not is_local(fs):
+        return
+    real_root = os.path.realpath(root)
+    real = os.path.realpath(path)
+    if real != real_root and not real.startswith(real_root.rstrip(os.sep) + os.sep):
+        raise SchemaError(f"{where}: {path} resolves to {real}, outside the cache root {real_root}")
+
+
+def read_json(fs: Any, path: str, error: type[Exception] = SchemaError) -> dict[str, Any]:
+    """A JSON object file of a cache (at most MAX_JSON_BYTES); ``error`` naming the file if it
+    is not one. FileNotFoundError passes through."""
+    size = fs.size(path)
+    if size is not None and int(size) > MAX_JSON_BYTES:
+        raise error(f"{path}: {size} bytes, more than the {MAX_JSON_BYTES} a metadata file may have")
+    return parse_json(fs.cat_file(path), path, error)
+
+
+def parse_json(raw: bytes, path: str, error: type[Exception] = SchemaError) -> dict[str, Any]:
+    try:
+        doc = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise error(f"{path}: not valid JSON ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict):
+        raise error(f"{path}: expected a JSON object, got {type(doc).__name__}")
+    return doc
 
 
 def atomic_write(fs: Any, path: str, data: bytes) -> None:

@@ -17,6 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from rvdata.cache.layout import MANIFEST_NAME, atomic_write, cache_fs, join
+from rvdata.cache.limits import MAX_MANIFEST_BYTES, MAX_MANIFEST_ROWS
 from rvdata.errors import SchemaError
 
 MANIFEST_SCHEMA = pa.schema(
@@ -109,15 +110,84 @@ def write_manifest(
 
 
 def read_manifest_file(fs: Any, root: str) -> pa.Table:
-    """Read and check CACHE/manifest.parquet (FileNotFoundError if there is none)."""
+    """Read and check CACHE/manifest.parquet (FileNotFoundError if there is none).
+
+    The file's bytes are read here and handed to pyarrow as a buffer: pyarrow reading from
+    a Python file object can abort the interpreter at exit (apache/arrow#34314, #39162).
+    Damage is a SchemaError naming the file; sizes the footer declares are bounded first.
+    """
     path = join(root, MANIFEST_NAME)
-    with fs.open(path, "rb") as f:
-        table = pq.read_table(f)
-    missing = [c for c in COLUMN_NAMES if c not in table.column_names]
-    if missing:
-        raise SchemaError(f"{path}: manifest lacks columns {missing}")
+    data = fs.cat_file(path)
+    try:
+        pf = pq.ParquetFile(pa.BufferReader(data))
+        meta = pf.metadata
+        declared = sum(meta.row_group(i).total_byte_size for i in range(meta.num_row_groups))
+        if meta.num_rows > MAX_MANIFEST_ROWS or declared > MAX_MANIFEST_BYTES:
+            raise SchemaError(f"{path}: declares {meta.num_rows} rows, {declared} bytes (at most "
+                              f"{MAX_MANIFEST_ROWS} rows, {MAX_MANIFEST_BYTES} bytes)")
+        names = pf.schema_arrow.names
+        if len(set(names)) != len(names):
+            raise SchemaError(f"{path}: manifest has duplicate column names {sorted(names)}")
+        missing = [c for c in COLUMN_NAMES if c not in names]
+        if missing:
+            raise SchemaError(f"{path}: manifest lacks columns {missing}")
+        table = pf.read(use_threads=False)
+    except (pa.ArrowException, OSError, ValueError, IndexError) as e:
+        raise SchemaError(f"{path}: not a readable Parquet manifest ({type(e).__name__}: {e})") from None
     for name in COLUMN_NAMES:
         want = MANIFEST_SCHEMA.field(name).type
-        if table.schema.field(name).type != want:
-            raise SchemaError(f"{path}: manifest column {name!r} is {table.schema.field(name).type}, expected {want}")
+        got = table.schema.field(name).type
+        if got != want:
+            raise SchemaError(f"{path}: manifest column {name!r} is {got}, expected {want}")
+        nulls = table.column(name).null_count
+        if nulls:
+            raise SchemaError(f"{path}: manifest column {name!r} has {nulls} null values")
     return table
+
+
+def manifest_problems(cols: Mapping[str, Sequence[Any]], where: str = MANIFEST_NAME,
+                      limit: int = 20) -> list[str]:
+    """What breaks the spec's rules in a manifest's columns (SPEC.md section 7), at most ``limit``.
+
+    Rows are >= 0 and unique per part; each part names one group ``parts/<part>.<attempt>.zarr``
+    (inside the cache root) and each group one part; sample ids are unique; num_objects is
+    within 0..MAX_OBJECTS. (Rows below the part's sample count are checked when it is read.)
+    """
+    from rvdata.cache.layout import check_group_path
+    from rvdata.cache.limits import MAX_OBJECTS
+
+    out: list[str] = []
+    group_of: dict[str, str] = {}
+    part_of: dict[str, str] = {}
+    seen_rows: dict[str, set[int]] = {}
+    seen_ids: dict[str, int] = {}
+    for i, (sid, part, row, group, nobj) in enumerate(zip(
+            cols["sample_id"], cols["part"], cols["row"], cols["part_path"], cols["num_objects"],
+            strict=True)):
+        if len(out) >= limit:
+            break
+        here = f"{where} row {i} (sample {sid!r})"
+        if group not in part_of:
+            try:
+                check_group_path(group, part, here)
+            except SchemaError as e:
+                out.append(str(e))
+                continue
+            part_of[group] = part
+        if part_of[group] != part:
+            out.append(f"{here}: part_path {group!r} belongs to part {part_of[group]!r}, row says {part!r}")
+            continue
+        if group_of.setdefault(part, group) != group:
+            out.append(f"{here}: part {part!r} is listed with two groups, {group_of[part]!r} and {group!r}")
+            continue
+        rows = seen_rows.setdefault(group, set())
+        if row < 0 or row in rows:
+            out.append(f"{here}: row {row} of part {part!r} is negative or listed twice")
+            continue
+        rows.add(row)
+        if not 0 <= nobj <= MAX_OBJECTS:
+            out.append(f"{here}: num_objects {nobj} outside 0..{MAX_OBJECTS}")
+        j = seen_ids.setdefault(sid, i)
+        if j != i:
+            out.append(f"{here}: sample_id {sid!r} also in row {j}")
+    return out

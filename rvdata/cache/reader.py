@@ -12,7 +12,6 @@ Notation: K: sweeps, H x W: range image, M: objects of the sample, S: samples pe
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import threading
@@ -23,20 +22,30 @@ from typing import Any
 import numpy as np
 
 from rvdata.cache.codecs import (
-    EMPTY_CHUNK,
     FEATURE_CHANNEL_ARRAYS,
     STORED_ARRAYS,
     STORED_BY_NAME,
     ChunkLayout,
     decode_chunk,
-    fill_chunk,
+    entry_problem,
     layout_from_metadata,
+    layout_problems,
     parse_shard_index,
     required_arrays,
 )
-from rvdata.cache.layout import cache_fs, is_local, join
-from rvdata.cache.manifest import read_manifest_file
-from rvdata.cache.spec import read_cache_metadata
+from rvdata.cache.layout import (
+    MANIFEST_NAME,
+    cache_fs,
+    check_group_path,
+    check_inside,
+    is_local,
+    join,
+    parse_json,
+    resolve,
+)
+from rvdata.cache.limits import check_shape
+from rvdata.cache.manifest import manifest_problems, read_manifest_file
+from rvdata.cache.spec import major_of, read_cache_metadata
 from rvdata.derive import CURRENT_KEYS, OFFSET_KEYS, SPHERICAL_KEYS, derive_sample
 from rvdata.errors import CorruptionError, SchemaError
 
@@ -67,49 +76,87 @@ def carve(specs: list[tuple[str, np.dtype[Any], tuple[int, ...]]]) -> dict[str, 
 class _Part:
     """One part's group: array layouts and shard indexes, read lazily and cached."""
 
-    def __init__(self, cache: Cache, part_id: str, group: str, sample_ids: list[str]) -> None:
+    def __init__(self, cache: Cache, part_id: str, group: str) -> None:
         self.cache = cache
         self.part_id = part_id
         self.group = group
-        self.path = join(cache.root, group)
-        self.sample_ids = sample_ids
+        where = f"{cache.root}/{MANIFEST_NAME}: part {part_id}"
+        self.attempt = check_group_path(group, part_id, where)
+        self.path = resolve(cache.root, group, where)
+        self.rows: dict[int, tuple[str, int]] = {}  # row -> (sample_id, manifest num_objects)
         self.layouts: dict[str, ChunkLayout] | None = None
         self.indexes: dict[tuple[str, int], np.ndarray] = {}
         self.lock = threading.Lock()
 
     def where(self, row: int) -> str:
-        sid = self.sample_ids[row] if 0 <= row < len(self.sample_ids) else "?"
+        sid = self.rows.get(row, ("?", 0))[0]
         return f"part {self.part_id} ({self.group}), sample {sid!r} (row {row})"
 
     def load_layouts(self) -> dict[str, ChunkLayout]:
         if self.layouts is None:
-            try:
-                group = json.loads(self.cache._cat_many([f"{self.path}/zarr.json"])[f"{self.path}/zarr.json"])
-                names = group["attributes"]["rvcache"]["arrays"]
-            except FileNotFoundError:
-                raise CorruptionError(f"part {self.part_id}: group {self.group} is missing") from None
-            except (KeyError, TypeError, json.JSONDecodeError, UnicodeDecodeError) as e:
-                raise CorruptionError(f"part {self.part_id}: {self.group}/zarr.json lacks the "
-                                      f"rvcache attributes ({type(e).__name__}: {e})") from None
-            missing = [n for n in required_arrays(names) if n not in names]
-            unknown = [n for n in names if n not in STORED_BY_NAME]
-            if missing or unknown:
-                raise SchemaError(f"part {self.part_id} ({self.group}): arrays {missing} missing, "
-                                  f"{unknown} unknown to this reader")
-            paths = {n: f"{self.path}/{n}/zarr.json" for n in names}
-            try:
-                blobs = self.cache._cat_many(list(paths.values()))
-            except FileNotFoundError as e:
-                raise CorruptionError(f"part {self.part_id} ({self.group}): missing {e}") from None
-            layouts = {}
-            for name, p in paths.items():
-                try:
-                    meta = json.loads(blobs[p])
-                except (json.JSONDecodeError, UnicodeDecodeError) as e:
-                    raise CorruptionError(f"part {self.part_id}: {p} is not valid JSON ({e})") from None
-                layouts[name] = layout_from_metadata(name, meta, where=f"part {self.part_id}: array")
-            self.layouts = layouts
+            self.layouts = self._load_layouts()
         return self.layouts
+
+    def _load_layouts(self) -> dict[str, ChunkLayout]:
+        """Array layouts, each checked against the spec's shapes and the group's attributes."""
+        cache = self.cache
+        check_inside(cache.fs, cache.root, self.path, f"part {self.part_id}")
+        gpath = f"{self.path}/zarr.json"
+        try:
+            group = parse_json(cache._cat_many([gpath])[gpath], gpath, CorruptionError)
+            attrs = group["attributes"]["rvcache"]
+            names = attrs["arrays"]
+            n, S = attrs["num_samples"], attrs["samples_per_shard"]
+            if not (isinstance(names, list) and all(isinstance(x, str) for x in names)
+                    and len(set(names)) == len(names)):
+                raise TypeError(f"arrays {names!r} is not a list of distinct names")
+            if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (n, S)):
+                raise TypeError(f"num_samples {n!r} / samples_per_shard {S!r} are not integers")
+        except FileNotFoundError:
+            raise CorruptionError(f"part {self.part_id}: group {self.group} is missing") from None
+        except (KeyError, TypeError) as e:
+            raise CorruptionError(f"part {self.part_id}: {self.group}/zarr.json lacks the "
+                                  f"rvcache attributes ({type(e).__name__}: {e})") from None
+        here = f"part {self.part_id} ({self.group})"
+        got = tuple(attrs.get(k) for k in ("part_id", "attempt", "K", "H", "W"))
+        want = (self.part_id, self.attempt, cache.K, cache.H, cache.W)
+        if got != want:
+            raise SchemaError(f"{here}: group attributes (part_id, attempt, K, H, W) = {got}, "
+                              f"expected {want} from the manifest and rvcache.json")
+        if "format_version" in attrs and major_of(attrs["format_version"], here) != major_of(
+                cache.spec["format_version"], "rvcache.json"):
+            raise SchemaError(f"{here}: group format_version {attrs['format_version']} differs in "
+                              f"major version from rvcache.json's {cache.spec['format_version']}")
+        top = max(self.rows, default=-1)
+        if top >= n:
+            raise SchemaError(f"{self.where(top)}: the manifest lists row {top}, the part holds "
+                              f"{n} samples")
+        missing = [a for a in required_arrays(names) if a not in names]
+        unknown = [a for a in names if a not in STORED_BY_NAME]
+        if missing or unknown:
+            raise SchemaError(f"{here}: arrays {missing} missing, {unknown} unknown to this reader")
+        paths = {name: f"{self.path}/{name}/zarr.json" for name in names}
+        try:
+            blobs = cache._cat_many(list(paths.values()))
+        except FileNotFoundError as e:
+            raise CorruptionError(f"part {self.part_id} ({self.group}): missing {e}") from None
+        layouts = {}
+        m_rows = set()
+        for name, p in paths.items():
+            meta = parse_json(blobs[p], p, CorruptionError)
+            lay = layout_from_metadata(name, meta, where=f"part {self.part_id}: array")
+            problems = layout_problems(lay, n=n, K=cache.K, H=cache.H, W=cache.W)
+            if lay.samples_per_shard != S:
+                problems.append(f"array {name!r}: {lay.samples_per_shard} samples per shard, the "
+                                f"group says {S}")
+            if problems:
+                raise SchemaError(f"{here}: {problems[0]}")
+            if STORED_BY_NAME[name].per_object:
+                m_rows.add(lay.shape[1])
+            layouts[name] = lay
+        if len(m_rows) > 1:
+            raise SchemaError(f"{here}: object arrays disagree on their object rows {sorted(m_rows)}")
+        return layouts
 
     def shard_path(self, layout: ChunkLayout, shard: int) -> str:
         return f"{self.path}/{layout.name}/{layout.shard_key(shard)}"
@@ -141,6 +188,9 @@ class Cache:
     def __init__(self, url: str, storage_options: dict[str, Any] | None = None) -> None:
         self.url = url
         self.storage_options = dict(storage_options or {})
+        self._fds: OrderedDict[str, int] = OrderedDict()
+        self._fd_lock = threading.Lock()
+        self._zarr_arrays: dict[tuple[str, str], Any] = {}
         self.fs, self.root = cache_fs(url, self.storage_options)
         self._local = is_local(self.fs)
         try:
@@ -151,23 +201,21 @@ class Cache:
             self.manifest = read_manifest_file(self.fs, self.root)
         except FileNotFoundError:
             raise SchemaError(f"{url}: no manifest.parquet (a build that has not finished)") from None
-        shape = self.spec["shape"]
-        self.K, self.H, self.W = int(shape["K"]), int(shape["H"]), int(shape["W"])
-        cols = self.manifest.select(["sample_id", "part", "row", "part_path"]).to_pydict()
+        self.K, self.H, self.W = check_shape(self.spec["shape"], "rvcache.json")
+        cols = self.manifest.select(["sample_id", "part", "row", "part_path", "num_objects"]).to_pydict()
+        problems = manifest_problems(cols, join(self.root, MANIFEST_NAME), limit=1)
+        if problems:
+            raise SchemaError(problems[0])
         self._row = np.asarray(cols["row"], dtype=np.int64)
         groups = cols["part_path"]
         self._parts: dict[str, _Part] = {}
-        ids_of: dict[str, list[str]] = {}
-        for sid, part, row, group in zip(cols["sample_id"], cols["part"], cols["row"], groups, strict=True):
-            ids = ids_of.setdefault(group, [])
-            ids.extend([""] * (row + 1 - len(ids)))
-            ids[row] = sid
-            if group not in self._parts:
-                self._parts[group] = _Part(self, part, group, ids)
+        for sid, part, row, group, nobj in zip(cols["sample_id"], cols["part"], cols["row"], groups,
+                                               cols["num_objects"], strict=True):
+            p = self._parts.get(group)
+            if p is None:
+                p = self._parts[group] = _Part(self, part, group)
+            p.rows[row] = (sid, nobj)
         self._part_of = [self._parts[g] for g in groups]
-        self._fds: OrderedDict[str, int] = OrderedDict()
-        self._fd_lock = threading.Lock()
-        self._zarr_arrays: dict[tuple[str, str], Any] = {}
 
     # -------------------------------------------------------------------- public API
     def __len__(self) -> int:
@@ -189,7 +237,7 @@ class Cache:
         """The contract dict of manifest row ``i`` (rvdata/contract.py)."""
         part, row = self._locate(i)
         stored, out = self._read_stored(part, row)
-        return derive_sample(stored, out=out)
+        return _derive_checked(part, row, stored, out)
 
     def read_stored(self, i: int) -> dict[str, Any]:
         """The stored arrays of manifest row ``i`` (schemas/SPEC.md), without derivation."""
@@ -202,15 +250,20 @@ class Cache:
         import zarr
 
         part, row = self._locate(i)
+        self._plan(part, row)  # zarr-python reads a missing chunk as fill values: refuse that first
         stored: dict[str, Any] = {}
-        for name in part.load_layouts():
-            key = (part.group, name)
-            arr = self._zarr_arrays.get(key)
-            if arr is None:
-                arr = zarr.open_array(self._zarr_store(f"{part.group}/{name}"), mode="r")
-                self._zarr_arrays[key] = arr
-            stored[name] = arr[row]
-        return derive_sample(self._finish_objects(_split_features(stored)))
+        try:
+            for name in part.load_layouts():
+                key = (part.group, name)
+                arr = self._zarr_arrays.get(key)
+                if arr is None:
+                    arr = zarr.open_array(self._zarr_store(f"{part.group}/{name}"), mode="r")
+                    self._zarr_arrays[key] = arr
+                stored[name] = arr[row]
+        except Exception as e:  # zarr-python's own errors for damaged bytes
+            raise CorruptionError(f"{part.where(row)}: zarr-python cannot read it "
+                                  f"({type(e).__name__}: {e})") from None
+        return _derive_checked(part, row, self._check_values(part, row, _split_features(stored)))
 
     def close(self) -> None:
         with self._fd_lock:
@@ -253,6 +306,7 @@ class Cache:
             if fd is not None:
                 self._fds.move_to_end(path)
                 return fd
+            check_inside(self.fs, self.root, path, "shard file")
             fd = os.open(path, os.O_RDONLY)
             self._fds[path] = fd
             if len(self._fds) > _MAX_FDS:
@@ -271,17 +325,25 @@ class Cache:
         return {p: blobs[p] if p in blobs else blobs[self.fs._strip_protocol(p)] for p in paths}
 
     def _read_ranges(self, ranges: list[tuple[str, int, int]], part: _Part, row: int) -> list[bytes]:
-        """Bytes [start, end) of each (path, start, end); CorruptionError if a file is missing."""
+        """Bytes [start, end) of each (path, start, end); CorruptionError if a file is missing
+        or shorter. Every range was bounded (codecs.entry_problem) before it gets here."""
         try:
             if self._local:
                 out = []
                 for path, start, end in ranges:
                     out.append(os.pread(self._fd(path), end - start, start))
-                return out
-            return list(self.fs.cat_ranges([r[0] for r in ranges], [r[1] for r in ranges],
-                                           [r[2] for r in ranges], on_error="raise"))
+            else:
+                out = list(self.fs.cat_ranges([r[0] for r in ranges], [r[1] for r in ranges],
+                                              [r[2] for r in ranges], on_error="raise"))
         except FileNotFoundError as e:
             raise CorruptionError(f"{part.where(row)}: missing file ({e})") from None
+        except IsADirectoryError as e:
+            raise CorruptionError(f"{part.where(row)}: a folder where a shard file belongs ({e})") from None
+        for (path, start, end), blob in zip(ranges, out, strict=True):
+            if len(blob) != end - start:
+                raise CorruptionError(f"{part.where(row)}: {path} ends before byte {end} "
+                                      f"(got {len(blob)} of bytes {start}..{end})")
+        return out
 
     def _read_stored(self, part: _Part, row: int) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         shard, ranges, names = self._plan(part, row)
@@ -293,7 +355,7 @@ class Cache:
         all of them is fetched in one concurrent request batch (local disk: one by one)."""
         locs = [self._locate(int(i)) for i in indices]
         if self._local:
-            return [_derive(self._read_stored(p, r)) for p, r in locs]
+            return [_derive_checked(p, r, *self._read_stored(p, r)) for p, r in locs]
         by_part: dict[str, tuple[_Part, set[int], int]] = {}
         for p, r in locs:  # shard indexes of every part and shard involved, in one batch
             lay = next(iter(p.load_layouts().values()))
@@ -316,7 +378,7 @@ class Cache:
         for (p, r), (shard, ranges, names) in zip(locs, plans, strict=True):
             mine = dict(zip(names, blobs[pos : pos + len(ranges)], strict=True))
             pos += len(ranges)
-            out.append(_derive(self._decode(p, r, shard, mine)))
+            out.append(_derive_checked(p, r, *self._decode(p, r, shard, mine)))
         return out
 
     def _plan(self, part: _Part, row: int) -> tuple[int, list[tuple[str, int, int]], list[str]]:
@@ -328,8 +390,9 @@ class Cache:
         ranges, names = [], []
         for name, lay in layouts.items():
             off, nbytes = (int(x) for x in part.indexes[(name, shard)][j])
-            if off == EMPTY_CHUNK and nbytes == EMPTY_CHUNK:
-                continue
+            problem = entry_problem(off, nbytes, lay)
+            if problem is not None:
+                raise CorruptionError(f"{part.where(row)}: chunk of array {name!r} (shard {shard}) {problem}")
             ranges.append((part.shard_path(lay, shard), off, off + nbytes))
             names.append(name)
         return shard, ranges, names
@@ -353,24 +416,28 @@ class Cache:
         stored: dict[str, Any] = {}
         for name, lay in part.load_layouts().items():
             dest = out.get(name) if name in _DIRECT else scratch.get(name)
-            if name not in blobs:
-                stored[name] = fill_chunk(lay, dest)
-                continue
-            data = blobs[name]
-            expected = lay.inner[1:]
-            value = decode_chunk(data, lay, dest) if dest is None or dest.shape == expected else None
-            if value is None:
-                raise CorruptionError(
-                    f"{part.where(row)}: chunk of array {name!r} (shard {shard}) fails its crc32c "
-                    "checksum or does not match the array's shape"
-                )
-            stored[name] = value
-        return self._finish_objects(_split_features(stored)), out
+            try:
+                stored[name] = decode_chunk(blobs[name], lay, dest)
+            except CorruptionError as e:
+                raise CorruptionError(f"{part.where(row)}: chunk of array {name!r} (shard {shard}) {e}") from None
+        return self._check_values(part, row, _split_features(stored)), out
 
-    @staticmethod
-    def _finish_objects(stored: dict[str, Any]) -> dict[str, Any]:
-        """Cut the padded object arrays to the sample's object count."""
+    def _check_values(self, part: _Part, row: int, stored: dict[str, Any]) -> dict[str, Any]:
+        """Values the reader indexes with, checked (SPEC.md "Limits"); then the padded object
+        arrays cut to the sample's object count."""
         M = int(stored.pop("num_objects"))
+        m_rows = len(stored["boxes"])
+        listed = part.rows[row][1]
+        if not 0 <= M <= m_rows or listed != M:
+            raise CorruptionError(f"{part.where(row)}: stored num_objects {M}, the manifest says "
+                                  f"{listed} (the part has {m_rows} object rows)")
+        P = self.H * self.W
+        for name, lo, hi in (("warp_index", -1, P), ("current_index", -1, P),
+                             ("cell_instance", -1, M), ("point_index", -1, None)):
+            a = stored[name]
+            if a.size and (int(a.min()) < lo or (hi is not None and int(a.max()) >= hi)):
+                raise CorruptionError(f"{part.where(row)}: {name} holds values outside "
+                                      f"[{lo}, {hi if hi is not None else 'inf'})")
         for a in STORED_ARRAYS:
             if a.per_object:
                 stored[a.name] = np.ascontiguousarray(stored[a.name][:M])
@@ -380,9 +447,12 @@ class Cache:
 _tls = threading.local()
 
 
-def _derive(pair: tuple[dict[str, Any], dict[str, np.ndarray]]) -> dict[str, Any]:
-    stored, out = pair
-    return derive_sample(stored, out=out)
+def _derive_checked(part: _Part, row: int, stored: dict[str, Any],
+                    out: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    try:
+        return derive_sample(stored, out=out)
+    except np.linalg.LinAlgError as e:  # a singular current_SE3_sensor
+        raise CorruptionError(f"{part.where(row)}: current_SE3_sensor cannot be inverted ({e})") from None
 
 
 def _split_features(stored: dict[str, Any]) -> dict[str, Any]:

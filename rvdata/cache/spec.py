@@ -10,7 +10,8 @@ import json
 from typing import Any
 
 from rvdata.cache.codecs import ALL_STORED_ARRAYS
-from rvdata.cache.layout import METADATA_NAME, PARTS_DIR, atomic_write, cache_fs, join
+from rvdata.cache.layout import METADATA_NAME, PARTS_DIR, atomic_write, cache_fs, join, read_json
+from rvdata.cache.limits import check_shape
 from rvdata.contract import (
     AUGMENTATION_FIELDS,
     BOX_FIELDS,
@@ -38,7 +39,9 @@ def cache_metadata(
     """The rvcache.json document (see schemas/SPEC.md)."""
     sensor_d = _sensor_dict(sensor)
     K = int(config.get("num_sweeps", 5))
+    class_map = config.get("class_map") or {"vehicle": []}
     return {
+        "classes": list(class_map),  # box_class c is classes[c - 1] (JSON objects are unordered)
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "source": str(source),
@@ -110,13 +113,34 @@ def check_version(doc: dict[str, Any], where: str) -> None:
         )
 
 
+def check_metadata(doc: dict[str, Any], where: str) -> tuple[int, int, int]:
+    """(K, H, W) of a version-checked rvcache.json; SchemaError naming the key that is wrong.
+
+    Checks what a reader relies on: ``shape`` within the format's limits (limits.py) and
+    agreeing with ``sensor``, and the strings ``inspect`` prints.
+    """
+    check_version(doc, where)
+    K, H, W = check_shape(doc.get("shape"), where)
+    for key in ("format_version", "source", "build_id"):
+        if not isinstance(doc.get(key), str) or not doc[key]:
+            raise SchemaError(f"{where}: {key!r} is missing or not a non-empty string")
+    sensor = doc.get("sensor")
+    if not isinstance(sensor, dict):
+        raise SchemaError(f"{where}: 'sensor' is missing or not an object")
+    elev, width = sensor.get("elevations_deg"), sensor.get("width")
+    if not isinstance(elev, list) or len(elev) != H or width != W:
+        n = len(elev) if isinstance(elev, list) else None
+        raise SchemaError(f"{where}: sensor has {n} elevations and width {width!r}, shape says H={H} W={W}")
+    classes = doc.get("classes")
+    if classes is not None and not (isinstance(classes, list) and classes
+                                    and all(isinstance(c, str) for c in classes)):
+        raise SchemaError(f"{where}: 'classes' must be a non-empty list of class names")
+    return K, H, W
+
+
 def read_cache_metadata(fs: Any, root: str) -> dict[str, Any]:
-    """Parse and version-check CACHE/rvcache.json (FileNotFoundError if missing)."""
+    """Parse and check CACHE/rvcache.json (FileNotFoundError if missing; SchemaError if bad)."""
     path = join(root, METADATA_NAME)
-    raw = fs.cat_file(path)
-    try:
-        doc = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SchemaError(f"{path}: not valid JSON ({e})") from None
-    check_version(doc, path)
+    doc = read_json(fs, path)
+    check_metadata(doc, path)
     return doc
