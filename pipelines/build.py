@@ -30,20 +30,24 @@ import os
 import resource
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from pipelines.engines import EngineName, make_engine
+from pipelines.lease import Lease, command_line
+from pipelines.progress import Progress
 from pipelines.report import BuildReport, SceneOutcome, cache_content_hash, write_report
 from pipelines.store import (
     CacheState,
+    StorageError,
     check_compatible,
     inspect_cache_dir,
     remove_cache,
     staged_leftovers,
+    storage_errors,
 )
 from pipelines.tasks import PartResult, PartTask, ReadSweep, convert_part, part_id_for, storage_env
 from rvdata.config import BuildConfig
@@ -67,6 +71,7 @@ class BuildOptions:
     append: bool = False
     force: bool = False
     quiet: bool = False
+    break_lease: bool = False  # take the cache's lease even from a live holder
 
     def __post_init__(self) -> None:
         if not self.out:
@@ -135,26 +140,46 @@ def build_cache(
     config: BuildConfig,
     options: BuildOptions,
     read_sweep: ReadSweep | None = None,
+    source_config: Mapping[str, Any] | None = None,
 ) -> BuildReport:
     """Plan, convert and commit one cache (see the module docstring). -> the build report.
 
     ``planner(failures)`` runs on the driver, returns the ScenePlans and appends an
     InputError per scene it cannot plan. ``read_sweep`` (picklable, top-level) reads one
-    sweep in the workers; None means nuScenes ``.pcd.bin`` files.
-    Raises ConfigError for usage/config problems (exit 2); scene failures are in the report.
+    sweep in the workers; None means nuScenes ``.pcd.bin`` files. ``source_config`` (the
+    MCAP ``[mcap]`` table) is stored in rvcache.json as ``config.source_config`` and is
+    part of the build id, so a rerun with other topics, fields or slices is refused.
+    The whole build runs under the cache's lease (pipelines.lease): a second writer gets
+    LeaseHeldError. Raises ConfigError for usage/config problems (exit 2), StorageError
+    when the storage refuses writes (exit 1); scene failures are in the report.
     """
+    url = normalize_url(options.out)
+    storage = dict(config.storage)
+    inspect_cache_dir(url, storage)  # refuse a foreign folder before writing a lease into it
+    with Lease(url, storage, command=command_line(), break_lease=options.break_lease) as lease:
+        return _build_leased(planner, source=source, config=config, options=options,
+                             read_sweep=read_sweep, source_config=source_config, lease=lease)
+
+
+def _build_leased(
+    planner: Planner, *, source: str, config: BuildConfig, options: BuildOptions,
+    read_sweep: ReadSweep | None, source_config: Mapping[str, Any] | None, lease: Lease,
+) -> BuildReport:
     started = datetime.now(UTC).isoformat(timespec="seconds")
     t_start = time.perf_counter()
     url = normalize_url(options.out)
     storage = dict(config.storage)
     stored_config = content_config(config)
+    if source_config is not None:
+        stored_config["source_config"] = json.loads(json.dumps(dict(source_config)))
     build_id = build_id_of(stored_config, source)
 
-    state = inspect_cache_dir(url, storage)
+    state = inspect_cache_dir(url, storage)  # read again, now that no one else writes
     if state.has_metadata or state.committed:
         if options.force:
             logger.warning("--force: removing the existing cache at %s", url)
-            remove_cache(url, storage)
+            with storage_errors("(removing) the old cache", url):
+                remove_cache(url, storage)
             state = CacheState(has_metadata=False, stored_config=None, committed={})
         else:
             check_compatible(url, state, stored_config, source)
@@ -184,8 +209,9 @@ def build_cache(
 
     sensor = config.sensor_spec.to_dict()
     if not state.has_metadata:
-        write_cache_metadata(url, config=stored_config, sensor=sensor, source=source,
-                             build_id=build_id, storage_options=storage)
+        with storage_errors("rvcache.json", url):
+            write_cache_metadata(url, config=stored_config, sensor=sensor, source=source,
+                                 build_id=build_id, storage_options=storage)
 
     outcomes: dict[str, SceneOutcome] = {}
     for part_id, e in unplanned.items():
@@ -217,16 +243,18 @@ def build_cache(
         engine = make_engine(options.engine, options.workers, ray_address=options.ray_address)
         engine_name, workers = engine.name, engine.workers
         try:
-            for r in _run_with_progress(engine, tasks, config, quiet=options.quiet):
+            for r in _run_with_progress(engine, tasks, config, quiet=options.quiet, lease=lease):
                 outcomes[r.part_id] = SceneOutcome.from_result(
                     r, plans_by_part[r.part_id].bad_sweeps)
         finally:
             engine.close()
+    lease.check()
 
     committed = list_committed_parts(url, storage_options=storage)
     kept = {p: committed[p] for p in sorted(committed)
             if p in requested or (options.append and p in extra)}
-    write_manifest(url, [kept[p] for p in sorted(kept)], storage_options=storage)
+    with storage_errors("manifest.parquet", url):
+        write_manifest(url, [kept[p] for p in sorted(kept)], storage_options=storage)
     part_hashes = {p: info.content_hash for p, info in kept.items()}
     order = {p: i for i, p in enumerate([*plans_by_part, *sorted(outcomes)])}
     report = BuildReport(
@@ -241,7 +269,8 @@ def build_cache(
         staged_leftovers=staged_leftovers(url, storage, committed),
         driver_cpu_s=round(driver_cpu_s(), 3),
     )
-    write_report(report, storage)
+    with storage_errors("build_report.json", url):
+        write_report(report, storage)
     if not options.quiet:
         print(report.summary_text(), file=sys.stderr)
     else:  # no summary: the failures still reach the log
@@ -262,20 +291,20 @@ def _parts_of(plans: Sequence[ScenePlan]) -> dict[str, ScenePlan]:
 
 
 def _run_with_progress(
-    engine: Any, tasks: list[PartTask], config: BuildConfig, *, quiet: bool
+    engine: Any, tasks: list[PartTask], config: BuildConfig, *, quiet: bool, lease: Lease
 ) -> list[PartResult]:
-    """Run the tasks under a tqdm bar of frames (scheduled per scene: frames/s and ETA),
-    moved by the workers' live progress, with scenes done and failed beside it."""
-    from tqdm import tqdm
-
+    """Run the tasks under a progress display of frames (scheduled per scene), moved by the
+    workers' live progress, with scenes done and failed beside it (pipelines.progress: a bar
+    on a terminal, periodic lines otherwise). Stops at the first storage error (disk full:
+    every other scene would fail the same way) or when the lease is lost."""
     from rvdata.frames import frame_schedule
 
     scheduled = {t.part_id: len(frame_schedule(t.plan, config).sweep_indices) for t in tasks}
     shown = dict.fromkeys(scheduled, 0)  # frames of each part already on the bar
     results: list[PartResult] = []
     failed = 0
-    with tqdm(total=sum(scheduled.values()), unit="frame", desc="build", disable=quiet,
-              file=sys.stderr, dynamic_ncols=True, smoothing=0.1) as bar:
+    with Progress(sum(scheduled.values()), unit="frame", desc="build",
+                  enabled=not quiet) as bar:
 
         def advance(part_id: str, frames: int) -> None:
             frames = min(frames, scheduled.get(part_id, 0))
@@ -283,13 +312,17 @@ def _run_with_progress(
                 bar.update(frames - shown[part_id])
                 shown[part_id] = frames
 
-        bar.set_postfix_str(f"scenes 0/{len(tasks)}")
+        bar.postfix(f"scenes 0/{len(tasks)}")
         for r in engine.run(convert_part, tasks, on_progress=None if quiet else advance):
+            if r.error_type == "StorageError":
+                raise StorageError(f"{r.error}; the build stopped (committed parts are kept: "
+                                   "rerun when the storage is writable again)")
             results.append(r)
             failed += not r.ok
+            bar.postfix(f"scenes {len(results)}/{len(tasks)}"
+                        + (f", {failed} failed" if failed else ""))
             advance(r.part_id, scheduled[r.part_id])  # a failed scene's frames count as done
-            bar.set_postfix_str(f"scenes {len(results)}/{len(tasks)}"
-                                + (f", {failed} failed" if failed else ""))
+            lease.check()
     return results
 
 
@@ -309,10 +342,11 @@ def build_nuscenes(
     append: bool = False,
     force: bool = False,
     quiet: bool = False,
+    break_lease: bool = False,
 ) -> BuildReport:
     """Build a cache from a nuScenes-format dataset (what `rvdata build nuscenes` runs)."""
     options = BuildOptions(out=out, engine=engine, workers=workers, ray_address=ray_address,
-                           append=append, force=force, quiet=quiet)
+                           append=append, force=force, quiet=quiet, break_lease=break_lease)
     config = resolve_config(config_path, seed=seed, augmentations=augmentations)
     root = Path(dataroot)
     if not (root / version).is_dir():

@@ -58,10 +58,14 @@ def build_mcap(
     append: bool = False,
     force: bool = False,
     quiet: bool = False,
+    break_lease: bool = False,
 ) -> BuildReport:
-    """Build a cache from MCAP files / directories of them (what `rvdata build mcap` runs)."""
+    """Build a cache from MCAP files / directories of them (what `rvdata build mcap` runs).
+
+    The [mcap] table (after --slice-s) is part of the cache's identity (rvcache.json
+    ``config.source_config``): a rerun with other topics, fields or slices is refused."""
     options = BuildOptions(out=out, engine=engine, workers=workers, ray_address=ray_address,
-                           append=append, force=force, quiet=quiet)
+                           append=append, force=force, quiet=quiet, break_lease=break_lease)
     files = mcap_inputs(inputs)
     if not files:
         raise ConfigError("--input: no MCAP files given")
@@ -72,6 +76,8 @@ def build_mcap(
     config = resolve_config(config_path, seed=seed, augmentations=augmentations)
     source = McapSourceConfig.from_toml(config_path)
     if slice_s is not None:
+        if not slice_s >= 0:
+            raise ConfigError(f"--slice-s: expected seconds >= 0, got {slice_s}")
         source = replace(source, slice_s=slice_s)
     if flavour is not None and source.flavour != flavour:
         raise ConfigError(f"{config_path}: [mcap] flavour is {source.flavour!r}, --flavour {flavour!r}")
@@ -80,4 +86,4 @@ def build_mcap(
         return plan_mcap(files, source, split=split, failures=failures)
 
     return build_cache(planner, source=source.source, config=config, options=options,
-                       read_sweep=read_mcap_sweep)
+                       read_sweep=read_mcap_sweep, source_config=source.to_dict())

@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Mapping
+import os
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
 import fsspec
 
-from rvdata.errors import ConfigError
+from pipelines.tasks import STORAGE_FULL_ERRNOS
+from rvdata.errors import ConfigError, RVDataError
 
 logger = logging.getLogger(__name__)
 
@@ -24,6 +27,33 @@ METADATA_NAME = "rvcache.json"
 # Entries a cache folder may hold besides rvcache.json; anything else means the output
 # is some other folder, which a build never writes into (or removes with --force).
 CACHE_ENTRIES = frozenset({METADATA_NAME, "manifest.parquet", "parts", "build_report.json"})
+LEASE_NAME = ".rvcache.lease"  # pipelines.lease: never removed by --force or gc
+# errno values that mean the storage cannot take writes: the build stops (StorageError)
+# instead of failing every remaining scene the same way.
+STORAGE_ERRNOS = STORAGE_FULL_ERRNOS
+
+
+class StorageError(RVDataError):
+    """The cache's storage refused a write (disk full, quota, read-only): the build stops."""
+
+
+def storage_message(e: OSError, where: str) -> str:
+    """One line naming the path: ``/cache/parts/x.zarr/...: No space left on device``."""
+    reason = os.strerror(e.errno) if e.errno else (e.strerror or str(e))
+    return f"{e.filename or where}: {reason}"
+
+
+@contextmanager
+def storage_errors(what: str, where: str) -> Iterator[None]:
+    """Turn an OSError while writing ``what`` at ``where`` into one StorageError line."""
+    try:
+        yield
+    except OSError as e:
+        if isinstance(e, FileNotFoundError | IsADirectoryError | NotADirectoryError):
+            raise
+        raise StorageError(f"writing {what} failed: {storage_message(e, where)}; the build "
+                           "stopped (committed parts are kept: rerun when the storage is "
+                           "writable again)") from None
 
 
 @dataclass(frozen=True)
@@ -101,10 +131,17 @@ def check_compatible(url: str, state: CacheState, config: Mapping[str, Any],
 
 
 def remove_cache(url: str, storage: Mapping[str, Any]) -> None:
-    """Delete a cache (only called for a folder that inspect_cache_dir accepted as one)."""
+    """Delete a cache's content (only called for a folder that inspect_cache_dir accepted as
+    one, under the lease): the manifest first (readers stop seeing samples), then the rest;
+    the lease itself stays."""
     fs, path = _fs(url, storage)
-    if fs.exists(path):
-        fs.rm(path, recursive=True)
+    fs.invalidate_cache()
+    if not fs.exists(path):
+        return
+    entries = {p.rstrip("/").rsplit("/", 1)[-1]: p for p in fs.ls(path, detail=False)}
+    for name in sorted(entries, key=lambda n: (n != "manifest.parquet", n == "parts", n)):
+        if name != LEASE_NAME:
+            fs.rm(entries[name], recursive=True)
     fs.invalidate_cache()
 
 

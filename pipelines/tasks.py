@@ -16,6 +16,7 @@ Notation: F: frames of a scene, V = 1 + augmentations: variants per frame.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import logging
 import os
 import resource
@@ -30,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 
 from rvdata.config import BuildConfig
-from rvdata.errors import RVDataError
+from rvdata.errors import InputError, RVDataError
 from rvdata.frames import Frame
 from rvdata.plan import ScenePlan
 
@@ -41,6 +42,9 @@ ReadSweep = Callable[[ScenePlan, int], np.ndarray]
 # Environment variables that configure object storage; captured on the driver and applied
 # in each worker (a Ray worker on another node does not inherit the driver's environment).
 STORAGE_ENV_PREFIXES = ("AWS_", "FSSPEC_")
+
+# errno values of a storage that takes no more writes (pipelines.store.STORAGE_ERRNOS).
+STORAGE_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
 
 _SAFE_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
 
@@ -239,10 +243,31 @@ def _write_part(task: PartTask, stats: Any, counts: dict[str, int]) -> Any:
                 writer.append(builder.build(f), _row(f, sample_id, variant))
                 counts["samples"] += 1
         _check_driver()
+        if counts["samples"] == 0:  # never commit a scene empty: a rerun would skip it
+            raise _no_samples_error(task.plan, stats)
         return writer.commit()
     except BaseException:
         writer.abort()
         raise
+
+
+def _no_samples_error(plan: ScenePlan, stats: Any) -> InputError:
+    """The InputError of a scene that yields no sample (nothing of it is committed)."""
+    bad = dict(plan.bad_sweeps)
+    first = f"; e.g. sweep {min(bad)}: {bad[min(bad)]}" if bad else ""
+    counters = _stats_dict(stats)
+    why = ", ".join(f"{k.removeprefix('skipped_')} {v}" for k, v in counters.items()
+                    if k.startswith("skipped_") and v)
+    return InputError(
+        f"no frame of this scene could be built ({len(bad)} of {len(plan.sweep_paths)} sweeps "
+        f"unusable{first}; frames skipped: {why or 'none scheduled'}); nothing was committed",
+        path=bad_path(plan), scene=plan.scene)
+
+
+def bad_path(plan: ScenePlan) -> str | None:
+    """The file a plan's sweeps come from when they share one (an MCAP log), else None."""
+    paths = set(plan.sweep_paths)
+    return next(iter(paths)) if len(paths) == 1 else None
 
 
 def _stats_dict(stats: Any) -> dict[str, int]:
@@ -291,12 +316,25 @@ def _convert(task: PartTask) -> PartResult:
                       error_path=getattr(e, "path", None))
     except DriverGoneError as e:  # nobody will read this result; the staged part was aborted
         return result("failed", error=str(e), error_type="DriverGoneError")
+    except OSError as e:
+        if e.errno not in STORAGE_FULL_ERRNOS:
+            return _unexpected(result, e, scene)
+        # Disk full, quota, read-only: the driver stops the build (every scene would fail).
+        where = f"{task.cache_url}/parts/{task.part_id}"
+        reason = os.strerror(e.errno) if e.errno else str(e)
+        return result("failed", error=f"scene {scene}: writing part {task.part_id} failed: "
+                      f"{e.filename or where}: {reason}", error_type="StorageError",
+                      error_path=e.filename or where)
     except Exception as e:  # a bug must not stop the other scenes; it is reported in full
-        logger.exception("scene %s failed with an unexpected error", scene)
-        return result("failed", error=_named(f"unexpected {type(e).__name__}: {e}", scene),
-                      error_type="internal", traceback=traceback.format_exc())
+        return _unexpected(result, e, scene)
     return result("converted", content_hash=info.content_hash,
                   nbytes=getattr(info, "nbytes", None))
+
+
+def _unexpected(result: Callable[..., PartResult], e: Exception, scene: str) -> PartResult:
+    logger.exception("scene %s failed with an unexpected error", scene)
+    return result("failed", error=_named(f"unexpected {type(e).__name__}: {e}", scene),
+                  error_type="internal", traceback=traceback.format_exc())
 
 
 def _named(message: str, scene: str) -> str:

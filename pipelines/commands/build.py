@@ -6,8 +6,9 @@
     rvdata build mcap --input FILE_OR_DIR... [--flavour foxglove|ros2] [--split NAME]
         --out CACHE [--config pipelines/configs/mcap-<flavour>.toml] [...the same options]
 
-Exit codes: 0 every scene converted, 1 some scenes failed (see CACHE/build_report.json),
-2 usage or config error. Another source (``mcap``) adds its own sub-parser next to
+Exit codes: 0 every scene converted, 1 some scenes failed (see CACHE/build_report.json) or
+the storage refused writes, 2 usage or config error (also: another build holds the cache's
+lease), 3 unexpected error. Another source (``mcap``) adds its own sub-parser next to
 ``_add_nuscenes`` and reuses ``add_build_arguments`` and pipelines.build.build_cache.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 
+from pipelines.commands.args import non_negative_float, non_negative_int, positive_int
 from pipelines.engines import default_workers
 
 
@@ -25,23 +27,8 @@ def _scene_list(text: str) -> list[str]:
     return names
 
 
-def _int_at_least(minimum: int):  # type: ignore[no-untyped-def]
-    """An argparse type: an integer >= minimum."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected >= {minimum}, got {value}")
-        return value
-
-    return parse
-
-
-_positive_int = _int_at_least(1)
-_non_negative_int = _int_at_least(0)
+_positive_int = positive_int
+_non_negative_int = non_negative_int
 
 
 def add_build_arguments(p: argparse.ArgumentParser, *, default_config: str) -> None:
@@ -64,6 +51,9 @@ def add_build_arguments(p: argparse.ArgumentParser, *, default_config: str) -> N
                       help="add scenes to an existing cache, keeping its other parts")
     mode.add_argument("--force", action="store_true",
                       help="delete an existing cache at --out and rebuild it")
+    p.add_argument("--break-lease", action="store_true",
+                   help="take the cache's lease even if its holder looks alive (only when "
+                        "you know that build is gone)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
 
@@ -86,7 +76,7 @@ def _run_nuscenes(args: argparse.Namespace) -> int:
         args.dataroot, args.version, out=args.out, split=args.split, scenes=args.scenes,
         config_path=args.config, seed=args.seed, augmentations=args.augmentations,
         engine=args.engine, workers=args.workers, ray_address=args.ray_address,
-        append=args.append, force=args.force, quiet=args.quiet,
+        append=args.append, force=args.force, quiet=args.quiet, break_lease=args.break_lease,
     )
     return report.exit_code
 
@@ -99,7 +89,7 @@ def _add_mcap(sources: argparse._SubParsersAction) -> None:  # type: ignore[type
                    help="schema family (default: detected from the inputs' point cloud schemas)")
     p.add_argument("--split", default=None,
                    help="manifest split of every scene (default: the file's metadata, else [mcap] split)")
-    p.add_argument("--slice-s", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--slice-s", type=non_negative_float, default=None, metavar="SECONDS",
                    help="cut long logs into scenes of this many seconds (default: [mcap] slice_s)")
     add_build_arguments(p, default_config="mcap-<flavour>.toml")
     p.set_defaults(func=_run_mcap)
@@ -112,7 +102,7 @@ def _run_mcap(args: argparse.Namespace) -> int:
         args.input, out=args.out, flavour=args.flavour, split=args.split, slice_s=args.slice_s,
         config_path=args.config, seed=args.seed, augmentations=args.augmentations,
         engine=args.engine, workers=args.workers, ray_address=args.ray_address,
-        append=args.append, force=args.force, quiet=args.quiet,
+        append=args.append, force=args.force, quiet=args.quiet, break_lease=args.break_lease,
     )
     return report.exit_code
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from pipelines.commands.args import non_negative_int, positive_int, probability
+
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("eval", help="AP / L2 evaluation of a checkpoint on a cache (or --compare runs)")
@@ -18,12 +20,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--split", action="append", default=None,
                    help="split(s) to evaluate (repeatable; default: val and mini_val)")
-    p.add_argument("--variant", action="append", type=int, default=None, help="variant(s) (default 0)")
-    p.add_argument("--max-samples", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--variant", action="append", type=non_negative_int, default=None, help="variant(s) (default 0)")
+    p.add_argument("--max-samples", type=positive_int, default=None)
+    p.add_argument("--batch-size", type=positive_int, default=4)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--pictures", type=int, default=4, help="BEV pictures of the first N samples")
-    p.add_argument("--score-threshold", type=float, default=None, help="decode: class-probability threshold")
+    p.add_argument("--pictures", type=non_negative_int, default=4, help="BEV pictures of the first N samples")
+    p.add_argument("--score-threshold", type=probability, default=None, help="decode: class-probability threshold")
     p.add_argument("--name", default=None, help="run name in the tables (default: the run directory)")
     p.add_argument("--full-width", action="store_true",
                    help="evaluate whole images even when the model was trained on a crop (data.crop_width)")

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from pipelines.commands.args import non_negative_int, positive_int
+
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("export-mcap", help="write points, ground truth and predictions as MCAP (Foxglove)")
@@ -12,9 +14,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--checkpoint", default=None, help="checkpoint or run directory (adds /predictions)")
     p.add_argument("--out", required=True, help="output .mcap file")
     p.add_argument("--split", action="append", default=None, help="split(s) (default: all)")
-    p.add_argument("--variant", action="append", type=int, default=None, help="variant(s) (default 0)")
+    p.add_argument("--variant", action="append", type=non_negative_int, default=None, help="variant(s) (default 0)")
     p.add_argument("--scene", action="append", default=None, help="scene(s) (default: all)")
-    p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--max-samples", type=positive_int, default=None)
     p.add_argument("--device", default="cpu")
     p.set_defaults(func=_run)
 

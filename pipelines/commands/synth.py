@@ -7,6 +7,7 @@ import logging
 
 from tqdm import tqdm
 
+from pipelines.commands.args import non_negative_int, positive_float, positive_int
 from rvdata.errors import ConfigError
 from rvdata.synth import generate_nuscenes
 
@@ -16,9 +17,9 @@ log = logging.getLogger(__name__)
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("synth", help="generate a synthetic nuScenes-format dataset")
     p.add_argument("out", help="dataroot to create (must not hold a dataset of this version)")
-    p.add_argument("--scenes", type=int, default=3, help="number of scenes (default 3)")
-    p.add_argument("--seconds", type=float, default=10.0, help="annotated seconds per scene (default 10)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenes", type=positive_int, default=3, help="number of scenes (default 3)")
+    p.add_argument("--seconds", type=positive_float, default=10.0, help="annotated seconds per scene (default 10)")
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--sensor", choices=("hdl32", "lidar64"), default="hdl32")
     p.add_argument("--version", choices=("v1.0-mini", "v1.0-trainval"), default="v1.0-mini")
     p.add_argument("--format", choices=("nuscenes", "mcap-foxglove", "mcap-ros2"), default="nuscenes",
