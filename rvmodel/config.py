@@ -129,8 +129,21 @@ class OptimConfig:
     seed: int = 0
     log_every: int = 1
     checkpoint_every: int = 100
+    # Held-out evaluation during training (rvmodel.learning_curve): every eval_every steps
+    # (0: never) on eval_split (empty: the samples training never sees), at most
+    # eval_max_samples of them (0: all).
+    eval_every: int = 0
+    eval_split: tuple[str, ...] = ()
+    eval_max_samples: int = 64
 
     def __post_init__(self) -> None:
+        if isinstance(self.eval_split, str):
+            object.__setattr__(self, "eval_split", (self.eval_split,))
+        object.__setattr__(self, "eval_split", tuple(self.eval_split))
+        if not (isinstance(self.eval_every, int) and isinstance(self.eval_max_samples, int)
+                and self.eval_every >= 0 and self.eval_max_samples >= 0):
+            raise ConfigError(f"train.eval_every and train.eval_max_samples: expected integers >= 0, "
+                              f"got {self.eval_every!r}, {self.eval_max_samples!r}")
         _positive("train", steps=self.steps, lr_start=self.lr_start, lr_end=self.lr_end,
                   paper_steps=self.paper_steps, paper_decay_every=self.paper_decay_every,
                   log_every=self.log_every, checkpoint_every=self.checkpoint_every)
@@ -193,9 +206,14 @@ class TrainConfig:
     def from_toml(path: str | Path) -> TrainConfig:
         return TrainConfig.from_dict(load_toml(path), source=str(path))
 
-    def with_overrides(self, *, fusion: str | None = None, steps: int | None = None) -> TrainConfig:
-        """The command-line overrides (``--fusion``, ``--steps``) applied to this config."""
+    def with_overrides(self, *, fusion: str | None = None, steps: int | None = None,
+                       eval_every: int | None = None, eval_split: tuple[str, ...] | None = None) -> TrainConfig:
+        """The command-line overrides (``--fusion``, ``--steps``, ``--eval-every``, ``--eval-split``)."""
         cfg = self
+        if eval_every is not None:
+            cfg = replace(cfg, train=replace(cfg.train, eval_every=eval_every))
+        if eval_split is not None:
+            cfg = replace(cfg, train=replace(cfg.train, eval_split=tuple(eval_split)))
         if fusion is not None:
             cfg = replace(cfg, model=replace(cfg.model, fusion=fusion))  # type: ignore[arg-type]
         if steps is not None:

@@ -8,6 +8,9 @@
 * ``plot_speed_bins``: the paper's Fig. 4 -- per actor-speed and ego-speed bin, the
   relative improvement (%) of every run over a baseline run (e.g. Early Fusion) on one
   metric (L2 at 3 s by default), as grouped bars.
+* ``plot_learning_curve``: a run's metrics.csv against steps -- the training losses, the
+  held-out AP, and the held-out L2 at 1 s and 3 s with the zero-motion L2 of the same true
+  positives dashed beside it (rvmodel.learning_curve).
 
 Notation: M: ground-truth objects, D: detections, S = T + 1 = 7 steps.
 """
@@ -159,6 +162,50 @@ def plot_speed_bins(
         ax.grid(axis="y", alpha=0.3)
         if others:
             ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = _save(fig, out_path)
+    log.info("wrote %s", out)
+    return out
+
+
+def _column(rows: list[dict[str, str]], key: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(steps, values) of the rows where ``key`` holds a number."""
+    pairs = [(float(r["step"]), float(r[key])) for r in rows if r.get(key) not in (None, "")]
+    a = np.array(pairs, dtype=np.float64).reshape(-1, 2)
+    return a[:, 0], a[:, 1]
+
+
+def plot_learning_curve(out_path: str | Path, rows: list[dict[str, str]], *, dpi: int = 100) -> Path:
+    """Three panels against steps: training loss (log scale), held-out AP, held-out L2 (module doc).
+
+    ``rows``: metrics.csv rows as csv.DictReader gives them (held-out columns empty between
+    evaluations)."""
+    fig = Figure(figsize=(15, 4.2), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax_loss, ax_ap, ax_l2 = fig.subplots(1, 3)
+    for key, colour in (("loss", "black"), ("cls_loss", "C0"), ("reg_loss", "C1")):
+        x, y = _column(rows, key)
+        if len(x):
+            ax_loss.plot(x, np.maximum(y, 1e-12), color=colour, linewidth=0.8, label=key)
+    ax_loss.set_yscale("log")
+    ax_loss.set_title("training loss", fontsize=10)
+    for key, colour in (("heldout_ap_0.5", "C2"), ("heldout_ap_0.7", "C3")):
+        x, y = _column(rows, key)
+        ax_ap.plot(x, y, "o-", color=colour, markersize=3, label=f"AP@{key[-3:]}")
+    ax_ap.set_ylim(0.0, 1.0)
+    ax_ap.set_title("held-out AP", fontsize=10)
+    for h, colour in (("1s", "C0"), ("3s", "C1")):
+        x, y = _column(rows, f"heldout_l2_{h}_m")
+        ax_l2.plot(x, y, "o-", color=colour, markersize=3, label=f"L2 {h}")
+        x, y = _column(rows, f"heldout_zero_motion_l2_{h}_m")
+        ax_l2.plot(x, y, "--", color=colour, linewidth=1.0, label=f"zero motion {h}")
+    ax_l2.set_ylim(bottom=0.0)
+    ax_l2.set_ylabel("m")
+    ax_l2.set_title("held-out L2 of true positives (dashed: held still)", fontsize=10)
+    for ax in (ax_loss, ax_ap, ax_l2):
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     out = _save(fig, out_path)
     log.info("wrote %s", out)

@@ -9,6 +9,9 @@ into ``run_dir``:
 * ``metrics.csv``: one row per logged step: step, epoch, loss, cls_loss, reg_loss, lr,
   samples_per_s. A resumed run drops rows after its checkpoint before appending, so the
   file always reads as one uninterrupted run.
+* with ``[train] eval_every`` (``--eval-every``): held-out AP / L2 / zero-motion L2 columns
+  in the rows of the evaluated steps and ``learning_curve.png`` (rvmodel.learning_curve;
+  rank 0 evaluates, the other ranks wait).
 
 Resume (``resume=True``) restores everything and continues with the identical data order;
 losses then match an uninterrupted run step for step (on the same device and threads).
@@ -38,6 +41,7 @@ from rvdata.errors import ConfigError
 from rvmodel.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from rvmodel.config import TrainConfig
 from rvmodel.data import CacheStream, StreamLoader
+from rvmodel.learning_curve import HELDOUT_COLUMNS, HeldoutEval
 from rvmodel.loss import rv_loss
 from rvmodel.model import RVFuseNet
 from rvmodel.targets import build_targets
@@ -45,7 +49,7 @@ from rvmodel.targets import build_targets
 log = logging.getLogger(__name__)
 
 METRICS_NAME = "metrics.csv"
-METRIC_COLUMNS = ("step", "epoch", "loss", "cls_loss", "reg_loss", "lr", "samples_per_s")
+METRIC_COLUMNS = ("step", "epoch", "loss", "cls_loss", "reg_loss", "lr", "samples_per_s", *HELDOUT_COLUMNS)
 Progress = Callable[[int, int, dict[str, float]], None]  # (step done, total steps, metrics)
 
 
@@ -169,6 +173,7 @@ def _train(cache_url: str, run: Path, ckpt_path: Path, metrics_path: Path, cfg: 
     cuda = env.device.type == "cuda"
     end = tc.steps if stop_at is None else min(tc.steps, stop_at)
     losses: list[float] = []
+    heldout = HeldoutEval(cache_url, cfg, device=env.device) if tc.eval_every else None
     metrics_file = metrics_path.open("a", newline="") if env.rank == 0 else None
     writer = csv.DictWriter(metrics_file, fieldnames=METRIC_COLUMNS) if metrics_file else None
     ddp.train()
@@ -200,9 +205,18 @@ def _train(cache_url: str, run: Path, ckpt_path: Path, metrics_path: Path, cfg: 
                    "cls_loss": float(parts[1]), "reg_loss": float(parts[2]), "lr": lr,
                    "samples_per_s": dc.batch_size * env.world_size / (time.perf_counter() - t0)}
             losses.append(row["loss"])
-            if writer is not None and (step % tc.log_every == 0 or step == end):
+            evaluated = heldout is not None and heldout.due(step)
+            if heldout is not None and evaluated:  # held-out evaluation (rvmodel.learning_curve)
+                if env.rank == 0:
+                    row.update(heldout(model, step))  # type: ignore[arg-type]
+                    ddp.train()
+                if env.world_size > 1:
+                    dist.barrier()
+            if writer is not None and (step % tc.log_every == 0 or step == end or evaluated):
                 writer.writerow(row)
                 metrics_file.flush()  # type: ignore[union-attr]
+                if heldout is not None and evaluated:
+                    heldout.plot(metrics_path)
             if progress is not None and env.rank == 0:
                 progress(step, tc.steps, row)
             if step % tc.checkpoint_every == 0 or step == end:

@@ -19,6 +19,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="train TOML (default: tiny)")
     p.add_argument("--steps", type=int, help="override train.steps (total, also when resuming)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--eval-every", type=int, metavar="N",
+                   help="override train.eval_every: held-out AP / L2 every N steps into metrics.csv and "
+                        "OUT/learning_curve.png (0: never)")
+    p.add_argument("--eval-split", action="append", default=None, metavar="SPLIT",
+                   help="override train.eval_split (repeatable; default: the splits not trained on)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -28,7 +33,9 @@ def run(args: argparse.Namespace) -> int:
 
     from rvmodel.train import train
 
-    cfg = TrainConfig.from_toml(args.config).with_overrides(fusion=args.fusion, steps=args.steps)
+    cfg = TrainConfig.from_toml(args.config).with_overrides(
+        fusion=args.fusion, steps=args.steps, eval_every=args.eval_every,
+        eval_split=None if args.eval_split is None else tuple(args.eval_split))
     rank0 = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 shows a bar
     bar = None if args.no_progress or not rank0 else tqdm(total=cfg.train.steps, unit="step", dynamic_ncols=True)
 
