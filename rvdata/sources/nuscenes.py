@@ -1,4 +1,5 @@
-"""nuScenes planner: the only module that imports nuscenes-devkit.
+"""nuScenes planner: with nuscenes_tables (loading and diagnosing the tables), the only
+module that imports nuscenes-devkit.
 
 ``plan_nuscenes`` loads ``NuScenes(version, dataroot)`` once (on the driver) and makes one
 small, picklable ScenePlan per scene from the loaded tables (``plans_from_devkit`` does the
@@ -18,8 +19,13 @@ Failures are isolated per scene:
   frame assembly skips and counts the frames that would need it.
 * Scene-level problems (no LIDAR_TOP sweeps, a broken annotation chain: prev/next that
   point to a missing annotation or disagree with the time order, non-finite or
-  non-positive annotation values, two annotations of one instance at one time) make an
-  InputError naming the scene and the table file. Other scenes are still planned. Pass a
+  non-positive annotation values, two annotations of one instance at one time, an
+  annotation of an instance that ``instance.json`` lacks, a calibration whose rotation is
+  not a unit quaternion, LIDAR_TOP timestamps that do not increase along the sample_data
+  prev/next chain, no sweep with a usable ego pose, ego motion faster than
+  MAX_EGO_SPEED_MPS between two sweeps) make an InputError naming the scene, the table
+  file and the record. Other scenes are still planned. A table that is not valid JSON
+  fails the whole dataset with an InputError naming that file. Pass a
   list as ``failures`` to collect these errors and get the good plans; without it,
   ``plan_nuscenes`` raises one InputError listing every failed scene after planning all.
 
@@ -51,32 +57,15 @@ from numpy.typing import NDArray
 from rvdata.errors import ConfigError, InputError
 from rvdata.geometry import quat_to_matrix
 from rvdata.plan import ScenePlan, Track
+from rvdata.sources.nuscenes_tables import MAX_EGO_SPEED_MPS, UNIT_QUATERNION_TOL
+from rvdata.sources.nuscenes_tables import SceneError as _SceneError
+from rvdata.sources.nuscenes_tables import check_sweeps as _check_sweeps
+from rvdata.sources.nuscenes_tables import load_devkit as _load_devkit
+from rvdata.sources.nuscenes_tables import usable_poses as _usable_poses
 
 logger = logging.getLogger(__name__)
 
 LIDAR_CHANNEL = "LIDAR_TOP"
-
-
-class _SceneError(Exception):
-    """Internal: a scene-level problem, turned into an InputError for that scene."""
-
-    def __init__(self, message: str, table: str) -> None:
-        super().__init__(message)
-        self.table = table
-
-
-def _load_devkit(dataroot: str, version: str) -> Any:
-    from nuscenes.nuscenes import NuScenes
-
-    table_root = os.path.join(dataroot, version)
-    if not os.path.isdir(table_root):
-        raise InputError(f"no nuScenes tables for version {version!r}", path=table_root)
-    try:
-        return NuScenes(version=version, dataroot=dataroot, verbose=False)
-    except (KeyError, IndexError, ValueError, AssertionError, OSError) as e:
-        # ValueError covers json.JSONDecodeError; KeyError a dangling token in the tables.
-        raise InputError(f"nuscenes-devkit cannot load the tables: {type(e).__name__}: {e}",
-                         path=table_root) from None
 
 
 def _split_scenes(nusc: Any, split: str) -> list[str]:
@@ -188,6 +177,13 @@ class _Sweeps:
     ego_pose_tokens: list[str]
     missing_pose: NDArray[np.bool_]
     global_SE3_sensor: NDArray[np.float64]  # (S, 4, 4)
+    prevs: list[str]  # sample_data prev / next tokens (the LIDAR_TOP chain)
+    nexts: list[str]
+    ego_translation_m: NDArray[np.float64]  # (S, 3) NaN where the pose is missing
+    bad_ego_rotation: NDArray[np.bool_]  # ego pose rotation not a unit quaternion
+    bad_calibration: NDArray[np.bool_]  # its calibrated_sensor rotation is not a unit quaternion
+    calibration_tokens: list[str]
+    calibration_norms: NDArray[np.float64]
 
 
 def _column(recs: list[dict[str, Any]], key: str, order: list[int]) -> list[Any]:
@@ -230,8 +226,14 @@ def _sweep_columns(nusc: Any, sample_code: dict[str, int], n_scenes: int, root: 
     cs = _floats(map(chain.from_iterable, map(itemgetter("translation", "rotation"), cs_recs)),
                  7, len(cs_recs), "calibrated_sensor translation / rotation",
                  os.path.join(table_root, "calibrated_sensor.json"))
+    cs_norm = np.linalg.norm(cs[:, 3:], axis=1)
+    cs_bad = ~(np.abs(cs_norm - 1.0) <= UNIT_QUATERNION_TOL)  # NaN counts as bad
+    ego_norm = np.linalg.norm(ego[:, 3:], axis=1)
+    ego_bad = ~missing & ~(np.abs(ego_norm - 1.0) <= UNIT_QUATERNION_TOL)
     ego_SE3_sensor = _poses(cs[:, :3], cs[:, 3:])
     global_SE3_sensor = (_poses(ego[:, :3], ego[:, 3:]) @ ego_SE3_sensor[cs_idx.reshape(-1)])[order]
+    cs_tokens = list(cs_of)
+    cs_row = cs_idx.reshape(-1)[order]
     prefix = root.rstrip(os.sep) + os.sep
     return _Sweeps(
         bounds=np.searchsorted(codes_all[sel][order], np.arange(n_scenes + 1)),
@@ -242,6 +244,13 @@ def _sweep_columns(nusc: Any, sample_code: dict[str, int], n_scenes: int, root: 
         ego_pose_tokens=list(map(ego_tokens.__getitem__, order_list)),
         missing_pose=missing[order],
         global_SE3_sensor=global_SE3_sensor,
+        prevs=_column(recs, "prev", order_list),
+        nexts=_column(recs, "next", order_list),
+        ego_translation_m=ego[order, :3],
+        bad_ego_rotation=ego_bad[order],
+        bad_calibration=cs_bad[cs_row],
+        calibration_tokens=[cs_tokens[c] for c in cs_row.tolist()],
+        calibration_norms=cs_norm[cs_row],
     )
 
 
@@ -379,8 +388,8 @@ def plan_nuscenes(
     nusc = None
     with _gc_paused():
         try:
-            nusc = _load_devkit(os.path.abspath(os.fspath(dataroot)), version)
-            return plans_from_devkit(nusc, split=split, scenes=scenes, failures=failures)
+            nusc, load_errors = _load_devkit(os.path.abspath(os.fspath(dataroot)), version)
+            return _plans(nusc, split, scenes, failures, load_errors)
         finally:
             if nusc is not None:
                 nusc.explorer = None  # break NuScenes <-> NuScenesExplorer: freed by refcount
@@ -415,7 +424,8 @@ def plans_from_devkit(
 
 
 def _plans(
-    nusc: Any, split: str | None, scenes: Sequence[str] | None, failures: list[InputError] | None
+    nusc: Any, split: str | None, scenes: Sequence[str] | None, failures: list[InputError] | None,
+    load_errors: dict[str, InputError] | None = None,
 ) -> list[ScenePlan]:
     root = os.path.abspath(nusc.dataroot)
     table_root = os.path.join(root, nusc.version)
@@ -427,28 +437,31 @@ def _plans(
     log_names = {rec["token"]: rec.get("logfile", rec["token"]) for rec in nusc.log}
     sweeps = _sweep_columns(nusc, sample_code, len(selected), root)
     anns = _annotation_columns(nusc, sample_code, len(selected), sample_ts)
+    if selected and not nusc.sample_annotation:
+        logger.warning("%s: the table holds no annotation: the cache will have no objects",
+                       os.path.join(table_root, "sample_annotation.json"))
 
     plans: list[ScenePlan] = []
     errors: list[InputError] = []
     for code, (name, split_label) in enumerate(selected):
+        lo, hi = int(sweeps.bounds[code]), int(sweeps.bounds[code + 1])
+        if load_errors and name in load_errors:
+            logger.warning("%s", load_errors[name])
+            errors.append(load_errors[name])
+            continue
         try:
             if code in anns.failures:
                 raise _SceneError(anns.failures[code], "sample_annotation")
-            lo, hi = int(sweeps.bounds[code]), int(sweeps.bounds[code + 1])
             if lo == hi:
                 raise _SceneError(f"no {LIDAR_CHANNEL} sample_data", "sample_data")
+            _check_sweeps(sweeps, lo, hi)
             tracks = _tracks_of(anns, int(anns.bounds[code]), int(anns.bounds[code + 1]))
+            poses, bad = _usable_poses(sweeps, lo, hi)
         except _SceneError as e:
             err = InputError(str(e), path=os.path.join(table_root, f"{e.table}.json"), scene=name)
             logger.warning("%s", err)
             errors.append(err)
             continue
-        poses = sweeps.global_SE3_sensor[lo:hi].copy()  # own, writable: NaN rows below
-        bad = {int(i): f"ego pose {sweeps.ego_pose_tokens[lo + i]} missing from ego_pose.json"
-               for i in np.flatnonzero(sweeps.missing_pose[lo:hi])}
-        for i in np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2))):
-            bad.setdefault(int(i), "non-finite ego pose or calibration")
-            poses[i] = np.nan
         if bad:
             logger.warning("scene %s: %d of %d sweeps have no usable pose", name, len(bad), hi - lo)
         scene_rec = scene_recs[name]
