@@ -57,7 +57,8 @@ from numpy.typing import NDArray
 from rvdata.errors import ConfigError, InputError
 from rvdata.geometry import quat_to_matrix
 from rvdata.plan import ScenePlan, Track
-from rvdata.sources.nuscenes_tables import MAX_EGO_SPEED_MPS, UNIT_QUATERNION_TOL
+from rvdata.sources.nuscenes_tables import MAX_EGO_SPEED_MPS as MAX_EGO_SPEED_MPS
+from rvdata.sources.nuscenes_tables import UNIT_QUATERNION_TOL
 from rvdata.sources.nuscenes_tables import SceneError as _SceneError
 from rvdata.sources.nuscenes_tables import check_sweeps as _check_sweeps
 from rvdata.sources.nuscenes_tables import load_devkit as _load_devkit

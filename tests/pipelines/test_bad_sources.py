@@ -119,7 +119,8 @@ def test_each_bad_table_fails_its_scene_naming_file_scene_and_record(
         assert f["stage"] == "plan", kind
         assert f["error_type"] == "InputError", kind
         assert f["path"].endswith(f"{VERSION}/{table}"), (kind, f["path"])
-        assert names[kind] in f["reason"] and record in f["reason"], (kind, f["reason"])
+        assert names[kind] in f["reason"], (kind, f["reason"])
+        assert record in f["reason"], (kind, f["reason"])
         assert problem in f["reason"], (kind, f["reason"])
 
 
