@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 from pipelines.experiments.fusion_ablation import report
-from pipelines.experiments.fusion_ablation.run import CroppedView, Experiment, main
+from pipelines.experiments.fusion_ablation.experiment import Experiment
+from pipelines.experiments.fusion_ablation.run import main
 from rvdata.errors import ConfigError
+from rvmodel.data import CroppedCache
 
 TINY_TOML = """
 [experiment]
@@ -93,7 +95,7 @@ def test_cropped_view_counts_only_cells_inside_the_crop(tiny_cache) -> None:  # 
     c0 = (W - width) // 2
     checked_outside = 0
     for i, full in enumerate(tiny_cache.samples):
-        got = CroppedView(cache, width)[i]
+        got = CroppedCache(cache, width)[i]
         assert got["valid"].shape[-1] == width
         inst = full["cell_instance"][:, c0 : c0 + width][full["valid"][-1][:, c0 : c0 + width]]
         M = len(full["boxes"])
@@ -128,6 +130,7 @@ def test_whole_ablation_on_tiny_settings_and_resume(tmp_path: Path) -> None:
         assert (m["fusion"], m["crop_width"], m["scenes"]) == (n.split("-")[0], 256, ["scene-0103"])
         assert m["num_samples"] == 6
         assert m["classes"]["1"]["num_gt"] > 0  # vehicles in the crop count as ground truth
+        assert set(m["mean"]["l2_zero_motion_m"]) == {"0", "1", "3"}  # rvmodel's measure, baseline beside
     for f in ("early", "late", "incremental"):  # the table's means are the per-seed metrics' means
         ap = [per_run[f"{f}-s{s}"]["mean"]["ap"]["0.7"] for s in (0, 1)]
         assert math.isclose(doc["summary"]["headline"][f]["ap_0.7"]["mean"], float(np.mean(ap)))
@@ -138,7 +141,7 @@ def test_whole_ablation_on_tiny_settings_and_resume(tmp_path: Path) -> None:
     assert any(not torch.equal(w[0][k], w[1][k]) for k in w[0])
     assert doc["warp_loss"]["samples"] == 2  # 6 held-out samples, every 3rd
     md = (results / "results.md").read_text()
-    for text in ("Incremental Fusion", "± ", "k->current", "fig4_speed_bins.png"):
+    for text in ("Incremental Fusion", "± ", "k->current", "fig4_speed_bins.png", "zero-motion 3s (cm)"):
         assert text in md
     for png in ("fig4_speed_bins.png", "seed0/speed_bins_l2_3s.png", "seed1/speed_bins_l2_3s.png"):
         assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -157,3 +160,16 @@ def test_whole_ablation_on_tiny_settings_and_resume(tmp_path: Path) -> None:
     assert partial["partial"]
     assert partial["config"]["seeds"] == [0]
     assert "PARTIAL RESULTS" in (results / "results.md").read_text()
+
+
+def test_report_does_not_import_the_runner() -> None:
+    """run.py drives report.py; report.py only needs the config (experiment.py)."""
+    import ast
+
+    import pipelines.experiments.fusion_ablation.report as report_module
+
+    tree = ast.parse(Path(report_module.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert "pipelines.experiments.fusion_ablation.run" not in imported
+    assert "pipelines.experiments.fusion_ablation.experiment" in imported

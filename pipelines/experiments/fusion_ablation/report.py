@@ -33,10 +33,11 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 if TYPE_CHECKING:
-    from pipelines.experiments.fusion_ablation.run import Experiment
+    from pipelines.experiments.fusion_ablation.experiment import Experiment
 
 LABELS = {"early": "Early Fusion", "late": "Late Fusion", "incremental": "Incremental Fusion"}
 HORIZONS = ("0", "1", "3")
+ZERO_MOTION_HORIZONS = ("1", "3")
 
 
 def _stat(values: list[float | None]) -> dict[str, Any]:
@@ -78,6 +79,8 @@ def summarise(exp: Experiment, metrics: dict[str, dict[str, Any]]) -> dict[str, 
         out["headline"][f] = {
             **{f"ap_{t:g}": _stat([m["mean"]["ap"].get(f"{t:g}") for m in ms]) for t in exp.eval_ap_ious},
             **{f"l2_{h}s_m": _stat([m["mean"]["l2_m"].get(h) for m in ms]) for h in HORIZONS},
+            **{f"zero_motion_l2_{h}s_m": _stat([m["mean"]["l2_zero_motion_m"].get(h) for m in ms])
+               for h in ZERO_MOTION_HORIZONS},
             "num_gt": [sum(c["num_gt"] for c in m["classes"].values()) for m in ms],
             "num_samples": [m["num_samples"] for m in ms],
         }
@@ -111,12 +114,15 @@ def summarise(exp: Experiment, metrics: dict[str, dict[str, Any]]) -> dict[str, 
 
 def table_ii(exp: Experiment, summary: dict[str, Any]) -> str:
     ious = [f"{t:g}" for t in exp.eval_ap_ious]
-    lines = ["| Method | " + " | ".join(f"AP_{t} (%)" for t in ious) + " | L2 0s (cm) | L2 1s (cm) | L2 3s (cm) | GT objects |",
-             "|---|" + "---|" * (len(ious) + 4)]
+    zm = [f"zero-motion {k}s (cm)" for k in ZERO_MOTION_HORIZONS]
+    lines = ["| Method | " + " | ".join(f"AP_{t} (%)" for t in ious) + " | L2 0s (cm) | L2 1s (cm) | L2 3s (cm) | "
+             + " | ".join(zm) + " | GT objects |",
+             "|---|" + "---|" * (len(ious) + 4 + len(zm))]
     for f in exp.fusions:
         h = summary["headline"][f]
         lines.append(f"| {LABELS[f]} | " + " | ".join(_fmt(h[f"ap_{t}"], 100, 1) for t in ious) + " | " + " | ".join(
-            _fmt(h[f"l2_{k}s_m"], 100, 1) for k in HORIZONS) + f" | {h['num_gt'][0]} |")
+            [_fmt(h[f"l2_{k}s_m"], 100, 1) for k in HORIZONS]
+            + [_fmt(h[f"zero_motion_l2_{k}s_m"], 100, 1) for k in ZERO_MOTION_HORIZONS]) + f" | {h['num_gt'][0]} |")
     return "\n".join(lines) + "\n"
 
 
@@ -278,7 +284,8 @@ K = {tc.model.num_sweeps} sweeps. Wall time of the whole script run: {wall_s / 6
 
 {table_ii(exp, summary)}
 AP at BEV IoU {", ".join(f"{t:g}" for t in exp.eval_ap_ious)} (the paper: 0.7); L2 of the BEV centre of true
-positives matched at IoU {exp.eval_l2_iou:g} (the paper and rvmodel's default: 0.5) at 0 / 1 / 3 s.
+positives matched at IoU {exp.eval_l2_iou:g} (the paper and rvmodel's default: 0.5) at 0 / 1 / 3 s; zero-motion:
+the L2 of the same true positives with their predicted t = 0 centre held still (rvmodel.metrics).
 
 ## Held-out loss (the training loss on the held-out samples; lower is better)
 

@@ -6,8 +6,9 @@ The paper's Table II / Fig. 4 claim, tested end to end with our own pipeline:
 2. one cache (pipelines.build.build_nuscenes);
 3. warp information loss of the held-out samples (rvdata.warp_stats), by ego speed;
 4. every fusion x seed trained with the same config, data and step budget (rvmodel.train);
-5. every run evaluated on the held-out split (rvmodel.predict + MetricAccumulator; with the
-   training crop applied to the evaluation images too, see ``CroppedView``);
+5. every run evaluated on the held-out split with rvmodel.evaluate.measure (the loop of
+   ``rvmodel eval``), through the training crop (rvmodel.data.CroppedCache) as ``rvmodel
+   eval`` does, plus the held-out loss (heldout.py);
 6. the report: mean +- spread over seeds (Table II), Fig. 4 plots (improvement over the
    baseline by ego- and actor-speed bin, error bars = seed spread), the warp-loss table
    beside it, per-seed comparison (rvmodel.evaluate.compare_runs).
@@ -31,8 +32,7 @@ import os
 import shlex
 import sys
 import time
-import tomllib
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,109 +42,14 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from pipelines.experiments.fusion_ablation import report  # noqa: E402
+from pipelines.experiments.fusion_ablation.experiment import HERE, Experiment  # noqa: E402
 from pipelines.experiments.fusion_ablation.heldout import heldout_loss  # noqa: E402
 from rvdata.errors import ConfigError  # noqa: E402
-from rvdata.synth import SynthConfig  # noqa: E402
-from rvmodel.config import FUSIONS, TrainConfig  # noqa: E402
 from rvmodel.data import CroppedCache  # noqa: E402
 
 log = logging.getLogger("fusion_ablation")
 
-HERE = Path(__file__).resolve().parent
-REPO = HERE.parents[2]
-
-
-@dataclass(frozen=True)
-class Experiment:
-    """The resolved config TOML (see config.toml for the meaning of each key)."""
-
-    out: Path
-    results: Path
-    fusions: tuple[str, ...]
-    baseline: str
-    seeds: tuple[int, ...]
-    workers: int
-    version: str
-    scenes: int
-    synth: SynthConfig
-    build_config: Path
-    eval_splits: tuple[str, ...]
-    eval_scenes: tuple[str, ...]
-    warp_every: int
-    eval_batch_size: int
-    eval_max_samples: int | None
-    train: TrainConfig
-    source: str
-    eval_ap_ious: tuple[float, ...] = (0.7, 0.5)
-    eval_l2_iou: float = 0.5
-    tag: str = ""  # runs and evaluations go to out/runs/<tag>/, out/eval/<tag>/ (dataset + cache shared)
-
-    def __post_init__(self) -> None:
-        bad = [f for f in self.fusions if f not in FUSIONS]
-        if bad or not self.fusions:
-            raise ConfigError(f"{self.source}: experiment.fusions: expected some of {FUSIONS}, got {self.fusions}")
-        if self.baseline not in self.fusions:
-            raise ConfigError(f"{self.source}: experiment.baseline {self.baseline!r} is not in fusions")
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
-            raise ConfigError(f"{self.source}: experiment.seeds: expected distinct seeds, got {self.seeds}")
-        if not (self.eval_splits or self.eval_scenes):
-            raise ConfigError(f"{self.source}: [eval] needs splits or scenes (the held-out samples)")
-        overlap = set(self.eval_scenes) & set(self.train.data.scenes)
-        if overlap:
-            raise ConfigError(f"{self.source}: scenes both trained and evaluated on: {sorted(overlap)}")
-        if 0.7 not in self.eval_ap_ious:
-            raise ConfigError(f"{self.source}: eval.ap_ious must include 0.7 (the paper's AP)")
-        if self.warp_every < 1 or self.eval_batch_size < 1:
-            raise ConfigError(f"{self.source}: eval.warp_every and eval.batch_size must be >= 1")
-
-    @staticmethod
-    def from_toml(path: str | Path, *, out: str | Path | None = None, results: str | Path | None = None) -> Experiment:
-        p = Path(path)
-        try:
-            d = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: config file not found") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p}: invalid TOML: {e}") from None
-        exp, synth, build, ev = (dict(d.pop(k, {})) for k in ("experiment", "synth", "build", "eval"))
-        version, scenes = synth.pop("version", "v1.0-mini"), int(synth.pop("scenes", 10))
-        try:
-            synth_cfg = SynthConfig(**synth)
-        except TypeError as e:
-            raise ConfigError(f"{p}: [synth] {e}") from None
-        train = TrainConfig.from_dict(d, source=str(p))
-
-        def path_of(v: str | Path) -> Path:
-            q = Path(v)
-            return q if q.is_absolute() else REPO / q
-
-        max_samples = int(ev.get("max_samples", 0))
-        return Experiment(
-            out=path_of(out or exp.get("out", "exp_out/fusion_ablation")),
-            results=path_of(results or exp.get("results", HERE / "results")),
-            fusions=tuple(exp.get("fusions", ("early", "late", "incremental"))),
-            baseline=str(exp.get("baseline", "early")), seeds=tuple(int(s) for s in exp.get("seeds", (0, 1))),
-            workers=int(exp.get("workers", 2)), version=version, scenes=scenes, synth=synth_cfg,
-            build_config=path_of(build.get("config", "pipelines/configs/nuscenes.toml")),
-            eval_splits=tuple(ev.get("splits", ())), eval_scenes=tuple(ev.get("scenes", ())),
-            warp_every=int(ev.get("warp_every", 2)),
-            eval_batch_size=int(ev.get("batch_size", 4)), eval_max_samples=max_samples or None,
-            train=train, source=str(p), tag=str(exp.get("tag", "")),
-            eval_ap_ious=tuple(float(v) for v in ev.get("ap_ious", (0.7, 0.5))),
-            eval_l2_iou=float(ev.get("l2_iou", 0.5)),
-        )
-
-    @property
-    def runs_dir(self) -> Path:
-        return self.out / "runs" / self.tag
-
-    @property
-    def eval_dir(self) -> Path:
-        return self.out / "eval" / self.tag
-
-    def run_config(self, fusion: str, seed: int) -> TrainConfig:
-        cfg = self.train.with_overrides(fusion=fusion)
-        return replace(cfg, train=replace(cfg.train, seed=seed))
+__all__ = ["Experiment", "main", "run"]
 
 
 def _say(msg: str) -> None:
@@ -299,37 +204,30 @@ def _same_eval(exp: Experiment, eval_dir: Path) -> bool:
     c = m.get("config", {})
     return (tuple(c.get("ap_ious", ())) == exp.eval_ap_ious and c.get("l2_iou") == exp.eval_l2_iou
             and tuple(m.get("splits", ())) == exp.eval_splits and tuple(m.get("scenes", ())) == exp.eval_scenes
-            and m.get("max_samples") == exp.eval_max_samples and "heldout_loss" in m)
-
-
-# The evaluation view of a crop-trained model is rvmodel's own (rvmodel.evaluate uses it too).
-CroppedView = CroppedCache
+            and m.get("max_samples") == exp.eval_max_samples and "heldout_loss" in m
+            and "l2_zero_motion_m" in m.get("mean", {}))
 
 
 def evaluate_cropped(exp: Experiment, cache: Any, run_dir: Path, eval_dir: Path, *, name: str) -> dict[str, Any]:
-    """rvmodel.evaluate.evaluate's measurement on CroppedView samples; writes metrics.json."""
+    """rvmodel.evaluate.measure on the held-out samples seen through the training crop (as
+    ``rvmodel eval`` does), plus the held-out loss; writes metrics.json."""
     import torch
 
     from rvmodel.checkpoint import load_model
     from rvmodel.decode import DecodeConfig
-    from rvmodel.evaluate import METRICS_NAME, predict
-    from rvmodel.metrics import EvalConfig, MetricAccumulator
+    from rvmodel.evaluate import METRICS_NAME, measure
+    from rvmodel.metrics import EvalConfig
 
     device = "cuda" if torch.cuda.is_available() else "cpu"  # as training (rvmodel.train.Dist)
     model, cfg = load_model(run_dir, map_location=device)
     ecfg = EvalConfig(classes=tuple(range(1, cfg.model.num_classes + 1)), ap_ious=exp.eval_ap_ious,
                       l2_iou=exp.eval_l2_iou)
     dcfg = DecodeConfig()
-    view = CroppedView(cache, cfg.data.crop_width, cfg.data.crop_center_deg)
+    view = CroppedCache(cache, cfg.data.crop_width, cfg.data.crop_center_deg)
     indices = eval_indices(exp, cache)
     ego = cache.manifest.column("ego_speed_mps").to_numpy(zero_copy_only=False)
-    acc = MetricAccumulator(ecfg)
-    for i, sample, det in predict(model, view, indices, decode_config=dcfg, batch_size=exp.eval_batch_size,
-                                  device=device):
-        acc.add(det_boxes=det.boxes, det_scores=det.score, det_labels=det.label, boxes=sample["boxes"],
-                box_valid=sample["box_valid"], box_class=sample["box_class"],
-                box_num_points=sample["box_num_points"], ego_speed_mps=float(ego[i]))
-    metrics = acc.compute()
+    metrics = measure(model, view, indices, ego_speed_mps=ego, decode_config=dcfg, eval_config=ecfg,
+                      batch_size=exp.eval_batch_size, device=device)
     metrics["heldout_loss"] = heldout_loss(model, cfg, view, indices, ego, ecfg.ego_speed_bins_mps, device=device)
     metrics.update(name=name, checkpoint=str(run_dir), splits=list(exp.eval_splits),
                    scenes=list(exp.eval_scenes), variants=[0], max_samples=exp.eval_max_samples,
@@ -342,7 +240,8 @@ def evaluate_cropped(exp: Experiment, cache: Any, run_dir: Path, eval_dir: Path,
 def dataset_facts(exp: Experiment, cache_url: str) -> dict[str, Any]:
     from rvdata import open_cache
 
-    m = open_cache(cache_url).manifest
+    cache = open_cache(cache_url)
+    m = cache.manifest
     split = np.array(m.column("split").to_pylist())
     ego = m.column("ego_speed_mps").to_numpy(zero_copy_only=False)
     scene = np.array(m.column("scene").to_pylist()) if "scene" in m.column_names else None
@@ -353,9 +252,7 @@ def dataset_facts(exp: Experiment, cache_url: str) -> dict[str, Any]:
                     "ego_speed_mps": {"min": float(ego[sel].min()), "median": float(np.median(ego[sel])),
                                       "max": float(ego[sel].max()),
                                       "fraction_ge_15": float(np.mean(ego[sel] >= 15.0))}}
-    from rvdata import open_cache as _open
-
-    ev = eval_indices(exp, _open(cache_url))
+    ev = eval_indices(exp, cache)
     e = ego[ev]
     facts["_eval"] = {"samples": int(ev.size), "ego_speed_mps_min": round(float(e.min()), 1),
                       "max": round(float(e.max()), 1),
