@@ -41,6 +41,7 @@ class ModelConfig:
     range_scale_m: float = 50.0  # input normalisation of ranges
     intensity_scale: float = 100.0
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
+    motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "backbone_channels", tuple(int(c) for c in self.backbone_channels))
@@ -54,7 +55,7 @@ class ModelConfig:
                   encoder_channels=self.encoder_channels, encoder_layers=self.encoder_layers,
                   blocks_per_stage=self.blocks_per_stage, groups=self.groups,
                   range_scale_m=self.range_scale_m, intensity_scale=self.intensity_scale,
-                  offset_scale_m=self.offset_scale_m)
+                  offset_scale_m=self.offset_scale_m, motion_scale_m=self.motion_scale_m)
         for c in (self.encoder_channels, *self.backbone_channels):
             if c % self.groups:
                 raise ConfigError(f"model: channel width {c} is not a multiple of groups={self.groups}")
@@ -76,6 +77,12 @@ class LossConfig:
     gt_scale_m: float = 0.1  # Laplace scale of the ground-truth corner distribution Q
     min_motion_m: float = 0.5  # displacement below which along-track falls back to heading
     regression_weight: float = 1.0
+    # Future steps: the corner means' KL gradient is multiplied by the detached predicted
+    # scale to this power (beta-NLL, Seitzer et al. 2022; rvmodel.loss.corner_kl): 1 gives
+    # them an L1 gradient whatever sigma has learned, 0 is the paper's plain KL (whose mean
+    # gradient shrinks as 1 / sigma: a growing sigma absorbs the error).
+    scale_weight_power: float = 1.0
+    detach_future_origin: bool = True  # future steps do not move the t = 0 box (rvmodel.targets)
 
     def __post_init__(self) -> None:
         if not self.focal_gamma >= 0:
@@ -83,6 +90,8 @@ class LossConfig:
         _positive("loss", alpha_0=self.alpha_0, alpha_t=self.alpha_t, beta_along=self.beta_along,
                   beta_cross=self.beta_cross, gt_scale_m=self.gt_scale_m,
                   min_motion_m=self.min_motion_m, regression_weight=self.regression_weight)
+        if not 0 <= self.scale_weight_power <= 1:
+            raise ConfigError(f"loss.scale_weight_power: expected in [0, 1], got {self.scale_weight_power!r}")
 
 
 @dataclass(frozen=True)

@@ -80,14 +80,31 @@ def corner_kl(pred_boxes: Tensor, log_sigma: Tensor, gt_boxes: Tensor, along_rad
 
     pred_boxes, gt_boxes: (N, T+1, 5); log_sigma: (N, T+1, 2); along_rad: (N, T+1).
     Returns (N, T+1, 2): mean over the 4 corners of KL, axis 0 along-track, 1 cross-track.
+
+    Future steps (t >= 1) with ``cfg.scale_weight_power`` p > 0: the value is the same KL,
+    but the corner means get the KL's gradient times sigma^p (sigma detached: p = 1 is an L1
+    gradient whatever sigma has learned, beta-NLL of Seitzer et al. 2022) and sigma gets the
+    plain KL's gradient at detached means (same optimum sigma = |error| + ...). t = 0 keeps
+    the paper's plain KL, whose 1 / sigma gradient sharpens a box that is nearly right.
     """
     rot = -along_rad[..., None]  # (N, T+1, 1) into (along, cross) coordinates
     pred = rotate(box_corners(pred_boxes), rot)  # (N, T+1, 4, 2)
     gt = rotate(box_corners(gt_boxes), rot)  # (N, T+1, 4, 2)
     scale = torch.exp(log_sigma.clamp(MIN_LOG_SIGMA, MAX_LOG_SIGMA))[..., None, :]  # (N, T+1, 1, 2)
     beta = pred.new_tensor([cfg.beta_along, cfg.beta_cross])
-    kl_same = laplace_kl(gt, cfg.gt_scale_m, pred, scale).mean(dim=2)  # (N, T+1, 2)
-    kl_flip = laplace_kl(gt[..., [2, 3, 0, 1], :], cfg.gt_scale_m, pred, scale).mean(dim=2)
+    flip = [2, 3, 0, 1]
+
+    def kl_of(gt_c: Tensor) -> Tensor:  # (N, T+1, 2) mean over corners
+        plain = laplace_kl(gt_c, cfg.gt_scale_m, pred, scale)  # (N, T+1, 4, 2)
+        if cfg.scale_weight_power <= 0:
+            return plain.mean(dim=2)
+        s_det = scale.detach()
+        mean_part = laplace_kl(gt_c, cfg.gt_scale_m, pred, s_det) * s_det ** cfg.scale_weight_power
+        sigma_part = laplace_kl(gt_c, cfg.gt_scale_m, pred.detach(), scale)
+        future = sigma_part + (mean_part - mean_part.detach())  # value: the KL
+        return torch.cat((plain[:, :1], future[:, 1:]), dim=1).mean(dim=2)
+
+    kl_same, kl_flip = kl_of(gt), kl_of(gt[..., flip, :])
     use_flip = ((kl_flip * beta).sum(-1) < (kl_same * beta).sum(-1))[..., None]  # (N, T+1, 1)
     return torch.where(use_flip, kl_flip, kl_same)
 
@@ -106,7 +123,8 @@ def regression_loss_sum(box_enc: Tensor, log_sigma: Tensor, targets: CellTargets
     enc = box_enc.float().permute(0, 2, 3, 1).reshape(-1, E)[targets.fg_cell]  # (N, E)
     ls = log_sigma.float().permute(0, 2, 3, 1).reshape(-1, S2)[targets.fg_cell]  # (N, 2(T+1))
     ls = ls.reshape(len(enc), S2 // 2, 2)  # (N, T+1, 2)
-    pred = decode_cell_boxes(enc, targets.fg_xy, targets.fg_azimuth)  # (N, T+1, 5)
+    pred = decode_cell_boxes(enc, targets.fg_xy, targets.fg_azimuth,
+                             detach_future_origin=cfg.detach_future_origin)  # (N, T+1, 5)
     obj = targets.fg_object
     kl = corner_kl(pred, ls, targets.obj_boxes[obj], targets.obj_along_rad[obj], cfg)  # (N, T+1, 2)
     steps = kl.shape[1]

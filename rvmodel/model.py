@@ -224,6 +224,13 @@ class RVFuseNet(nn.Module):
         self.cls_head = nn.Conv2d(c0, cfg.num_classes + 1, 1)
         self.box_head = nn.Conv2d(c0, encoding_channels(cfg.future_steps), 1)
         self.sigma_head = nn.Conv2d(c0, 2 * steps, 1)
+        # The box head learns motion in units of motion_scale_m per 0.5 s step: future
+        # displacement channels (2 + 4t + {0, 1}, t >= 1) are the head's output times
+        # motion_scale_m * t, so every channel the head sees is of order one (rvmodel.targets).
+        box_scale = torch.ones(encoding_channels(cfg.future_steps))
+        for t in range(1, steps):
+            box_scale[2 + 4 * t: 4 + 4 * t] = cfg.motion_scale_m * t
+        self.register_buffer("box_scale", box_scale[None, :, None, None], persistent=False)
         self._init_heads()
 
     def _init_heads(self) -> None:
@@ -231,7 +238,7 @@ class RVFuseNet(nn.Module):
         # Focal-loss prior (RetinaNet): start with p(background) ~ 0.99.
         cls_bias = torch.zeros(self.cfg.num_classes + 1)
         cls_bias[0] = math.log(99.0 * self.cfg.num_classes)
-        # Boxes start as a 4 m x 2 m car centred on the cell, heading along the ray.
+        # Boxes start as a 4 m x 2 m car centred on the cell, heading along the ray, standing still.
         box_bias = torch.zeros(encoding_channels(self.cfg.future_steps))
         box_bias[0], box_bias[1] = math.log(4.0), math.log(2.0)
         box_bias[4::4] = 1.0  # cos 2(yaw - theta) = 1 at every step
@@ -257,6 +264,6 @@ class RVFuseNet(nn.Module):
         y = self.backbone(fused)  # (B, c0, H, W)
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)
-            "box": self.box_head(y),  # (B, E, H, W)
+            "box": self.box_head(y) * self.box_scale,  # (B, E, H, W)
             "log_sigma": self.sigma_head(y),  # (B, 2 (T+1), H, W)
         }

@@ -6,11 +6,16 @@ its azimuth theta_i (both in ``current``, from the current sweep's features), so
 object looks the same to every cell whatever its bearing:
 
     channel 0, 1             log l, log w                          (once, size is constant)
-    channel 2 + 4t + 0, 1    (dx_t, dy_t) = R(-theta_i) (c_t - p_i)  centre offset, metres
+    channel 2, 3             (dx_0, dy_0) = R(-theta_i) (c_0 - p_i)  centre offset, metres
+    channel 2 + 4t + 0, 1    (dx_t, dy_t) = R(-theta_i) (c_t - c_0)  motion since t0, metres (t >= 1)
     channel 2 + 4t + 2, 3    cos 2(yaw_t - theta_i), sin 2(yaw_t - theta_i)
 
-for t = 0..T (t0 + 0.5 t s). Decoding inverts it: c_t = p_i + R(theta_i) (dx_t, dy_t),
-yaw_t = theta_i + atan2(sin, cos) / 2, (l, w) = exp(.). The doubled angle (paper, Sec.
+for t = 0..T (t0 + 0.5 t s). Decoding inverts it: c_0 = p_i + R(theta_i) (dx_0, dy_0),
+c_t = c_0 + R(theta_i) (dx_t, dy_t), yaw_t = theta_i + atan2(sin, cos) / 2, (l, w) = exp(.).
+Future centres are displacements from the object's own t = 0 centre, not offsets from the
+cell: a future channel is zero for a standing object whatever the cell, and an error of the
+t = 0 centre is not counted again at every future step (a departure from a per-step
+cell-relative encoding, measured in the README's objective table). The doubled angle (paper, Sec.
 III-E) makes the heading ambiguous by pi, which a box does not see (the loss matches
 corners up to that flip). Predicted ``log_sigma[..., t, a]`` is the log of the Laplace
 scale b (mean absolute deviation, metres) of every corner along-track (a = 0) and
@@ -65,27 +70,38 @@ def encode_cell_boxes(boxes: Tensor, cell_xy: Tensor, cell_azimuth: Tensor) -> T
     """Boxes (N, T+1, 5) (x, y, l, w, yaw) in current -> encodings (N, E) relative to the cells."""
     n, steps, _ = boxes.shape
     theta = cell_azimuth[:, None]  # (N, 1)
-    d = rotate(boxes[..., :2] - cell_xy[:, None, :], -theta)  # (N, T+1, 2)
+    origin = torch.cat((cell_xy[:, None, :], boxes[:, :1, :2].expand(n, steps - 1, 2)), dim=1)
+    d = rotate(boxes[..., :2] - origin, -theta)  # (N, T+1, 2) t=0: from the cell, t>0: from c_0
     rel = 2 * (boxes[..., 4] - theta)  # (N, T+1)
     per_step = torch.cat((d, torch.cos(rel)[..., None], torch.sin(rel)[..., None]), dim=-1)
     log_lw = torch.log(boxes[:, 0, 2:4].clamp(min=1e-3))  # (N, 2)
     return torch.cat((log_lw, per_step.reshape(n, steps * 4)), dim=1)  # (N, E)
 
 
-def decode_cell_boxes(box_enc: Tensor, cell_xy: Tensor, cell_azimuth: Tensor) -> Tensor:
+def decode_cell_boxes(box_enc: Tensor, cell_xy: Tensor, cell_azimuth: Tensor, *,
+                      detach_future_origin: bool = False) -> Tensor:
     """Per-cell encodings -> boxes in ``current``.
 
     box_enc: (N, E) with E = 2 + 4 (T+1) (layout in the module docstring); cell_xy: (N, 2)
     metres; cell_azimuth: (N,) radians. Returns (N, T+1, 5): x_m, y_m, length_m, width_m,
     yaw_rad (yaw wrapped to [-pi, pi), defined up to pi). Differentiable.
+
+    ``detach_future_origin`` (training only): the future boxes (t >= 1) use a detached copy
+    of the t = 0 centre and of the size, so that the loss of a future step trains only that
+    step's motion and heading and never moves the detection (rvmodel.loss).
     """
     n, e = box_enc.shape
     steps = (e - 2) // 4
     per_step = box_enc[:, 2:].reshape(n, steps, 4)  # (N, T+1, 4)
     theta = cell_azimuth[:, None]  # (N, 1)
-    centre = cell_xy[:, None, :] + rotate(per_step[..., :2], theta)  # (N, T+1, 2)
+    step_xy = rotate(per_step[..., :2], theta)  # (N, T+1, 2)
+    c0 = cell_xy + step_xy[:, 0]  # (N, 2) the t = 0 centre
+    c0_future = c0.detach() if detach_future_origin else c0
+    centre = torch.cat((c0[:, None], c0_future[:, None] + step_xy[:, 1:]), dim=1)  # (N, T+1, 2)
     yaw = wrap_angle(theta + 0.5 * torch.atan2(per_step[..., 3], per_step[..., 2]))  # (N, T+1)
-    lw = torch.exp(box_enc[:, :2].clamp(-6.0, 6.0))[:, None, :].expand(n, steps, 2)  # (N, T+1, 2)
+    lw0 = torch.exp(box_enc[:, :2].clamp(-6.0, 6.0))  # (N, 2)
+    lw_future = lw0.detach() if detach_future_origin else lw0
+    lw = torch.cat((lw0[:, None], lw_future[:, None].expand(n, steps - 1, 2)), dim=1)  # (N, T+1, 2)
     return torch.cat((centre, lw, yaw[..., None]), dim=-1)
 
 

@@ -126,3 +126,53 @@ def test_rv_loss_without_objects_is_classification_only_and_differentiable() -> 
     assert box.grad is not None
     assert float(box.grad.abs().sum()) == 0.0
     assert float(logits.grad.abs().sum()) > 0
+
+
+def _future_error_grads(log_sigma: float, cfg: LossConfig) -> torch.Tensor:
+    """Gradient of the regression loss w.r.t. the encoding when only step 3's centre is 2 m off."""
+    tg, enc = _targets([1], [0.0])
+    enc = enc.clone()
+    enc[0, 2 + 4 * 3] += 2.0  # step 3 displaced 2 m along the cell's ray
+    enc.requires_grad_(True)
+    ls = torch.full((1, 14, 1, 1), log_sigma)
+    s, _ = regression_loss_sum(enc, ls, tg, cfg)
+    s.backward()
+    assert enc.grad is not None
+    return enc.grad[0, :, 0, 0]
+
+
+def test_future_means_get_an_l1_gradient_whatever_sigma_has_learned() -> None:
+    # beta-NLL (scale_weight_power = 1): the mean's gradient does not shrink as sigma grows.
+    cfg = LossConfig(scale_weight_power=1.0)
+    g_small, g_large = _future_error_grads(0.0, cfg), _future_error_grads(math.log(20.0), cfg)
+    torch.testing.assert_close(g_small[2 + 4 * 3], g_large[2 + 4 * 3], rtol=1e-4, atol=1e-6)
+    # The paper's plain KL: 20x the scale, 1/20 of the gradient.
+    plain = LossConfig(scale_weight_power=0.0)
+    p_small, p_large = _future_error_grads(0.0, plain), _future_error_grads(math.log(20.0), plain)
+    assert float(p_large[2 + 4 * 3]) == pytest.approx(float(p_small[2 + 4 * 3]) / 20, rel=1e-3)
+
+
+def test_a_future_error_never_moves_the_detection() -> None:
+    grads = _future_error_grads(0.0, LossConfig(detach_future_origin=True))
+    # size and t = 0 centre / heading: only the (exact, zero-error) t = 0 term, ~0 at its kink
+    assert float(grads[:6].abs().max()) < 1e-5
+    assert float(grads[2 + 4 * 3].abs()) > 0.01
+    coupled = _future_error_grads(0.0, LossConfig(detach_future_origin=False))
+    assert float(coupled[2:4].abs().max()) > 0.01  # without the detach the t = 0 centre is pulled
+
+
+def test_beta_nll_leaves_the_loss_value_and_the_scale_gradient_of_the_plain_kl() -> None:
+    def run(power: float) -> tuple[float, torch.Tensor]:
+        tg, enc = _targets([1], [0.0])
+        enc = enc.clone()
+        enc[0, 2 + 4 * 3] += 2.0
+        ls = torch.full((1, 14, 1, 1), math.log(3.0), requires_grad=True)
+        s, _ = regression_loss_sum(enc, ls, tg, LossConfig(scale_weight_power=power))
+        s.backward()
+        assert ls.grad is not None
+        return float(s.detach()), ls.grad[0, :, 0, 0]
+
+    v1, g1 = run(1.0)
+    v0, g0 = run(0.0)
+    assert v1 == pytest.approx(v0, rel=1e-6)
+    torch.testing.assert_close(g1, g0)

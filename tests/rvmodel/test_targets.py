@@ -72,6 +72,22 @@ def test_zero_offset_decodes_to_the_cell_point_along_the_ray() -> None:
     torch.testing.assert_close(dec[:, :, 4], az[:, None].expand(2, 7))
 
 
+def test_future_channels_are_motion_since_t0_whatever_the_cell() -> None:
+    # A car standing at (20, 5) seen by two cells: future channels are zero for both;
+    # moving at 10 m/s along x, step t's channels are 5 t m rotated into the cell's frame.
+    xy = torch.tensor([[19.0, 4.0], [21.0, 5.5]], dtype=torch.float64)
+    az = torch.atan2(xy[:, 1], xy[:, 0])
+    still = torch.tensor([20.0, 5.0, 4.5, 1.9, 0.3], dtype=torch.float64).expand(2, 7, 5).clone()
+    enc = encode_cell_boxes(still, xy, az).reshape(2, -1)[:, 2:].reshape(2, 7, 4)  # (N, T+1, 4)
+    assert float(enc[:, 1:, :2].abs().max()) < 1e-12
+    assert float(enc[:, 0, :2].abs().min()) > 0.1  # t = 0 is relative to the cell
+    moving = still.clone()
+    moving[..., 0] += 5.0 * torch.arange(7, dtype=torch.float64)
+    enc = encode_cell_boxes(moving, xy, az).reshape(2, -1)[:, 2:].reshape(2, 7, 4)
+    for t in range(1, 7):
+        torch.testing.assert_close(rotate(enc[:, t, :2], az), torch.tensor([[5.0 * t, 0.0]] * 2, dtype=torch.float64))
+
+
 def test_box_corners_of_a_rotated_box() -> None:
     box = torch.tensor([1.0, 2.0, 4.0, 2.0, math.pi / 2])  # length along +y
     c = box_corners(box)
