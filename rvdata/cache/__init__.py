@@ -19,10 +19,11 @@ The format is specified in schemas/SPEC.md.
 from rvdata.cache.codecs import STORED_ARRAYS, StoredArray
 from rvdata.cache.inspect import inspect_cache
 from rvdata.cache.manifest import MANIFEST_SCHEMA, write_manifest
+from rvdata.cache.markers import list_committed_parts, part_data_problem, read_commit_markers
 from rvdata.cache.reader import Cache, open_cache
 from rvdata.cache.spec import write_cache_metadata
 from rvdata.cache.validate import ValidationReport, validate_cache
-from rvdata.cache.writer import PartInfo, PartWriter, list_committed_parts
+from rvdata.cache.writer import PartInfo, PartWriter
 
 __all__ = [
     "MANIFEST_SCHEMA",
@@ -35,6 +36,8 @@ __all__ = [
     "inspect_cache",
     "list_committed_parts",
     "open_cache",
+    "part_data_problem",
+    "read_commit_markers",
     "validate_cache",
     "write_cache_metadata",
     "write_manifest",

@@ -6,16 +6,18 @@ its bytes on storage against its uncompressed bytes (compression ratio).
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from rvdata.cache.layout import cache_fs, join
-from rvdata.cache.manifest import read_manifest_file
+from rvdata.cache.codecs import STORED_BY_NAME, layout_from_metadata
+from rvdata.cache.layout import MANIFEST_NAME, cache_fs, check_inside, join, parse_json, resolve
+from rvdata.cache.limits import check_shape
+from rvdata.cache.manifest import manifest_problems, read_manifest_file
 from rvdata.cache.spec import read_cache_metadata
+from rvdata.errors import CorruptionError, SchemaError
 
 
 @dataclass(frozen=True)
@@ -109,38 +111,56 @@ def _contract_bytes(K: int, H: int, W: int) -> int:
 def inspect_cache(url: str, storage_options: dict[str, Any] | None = None) -> CacheSummary:
     """Summarise the cache at ``url`` (what its manifest lists)."""
     fs, root = cache_fs(url, storage_options)
-    spec = read_cache_metadata(fs, root)
-    manifest = read_manifest_file(fs, root)
+    try:
+        spec = read_cache_metadata(fs, root)  # checked: every key printed below is there
+        manifest = read_manifest_file(fs, root)
+    except FileNotFoundError as e:
+        raise SchemaError(f"{url}: not a finished rvcache ({e.filename or e} is missing)") from None
     cols = manifest.to_pydict()
-    shape = {k: int(v) for k, v in spec.get("shape", {}).items()}
+    problems = manifest_problems(cols, join(root, MANIFEST_NAME), limit=1)
+    if problems:
+        raise SchemaError(problems[0])
+    K, H, W = check_shape(spec["shape"], "rvcache.json")
+    shape = {"K": K, "H": H, "W": W, "T": int(spec["shape"]["T"])}
     stored: Counter[str] = Counter()
     raw: Counter[str] = Counter()
     codecs: dict[str, str] = {}
     total = 0
     for group in sorted(set(cols["part_path"])):
-        gpath = join(root, group)
-        gmeta = json.loads(fs.cat_file(f"{gpath}/zarr.json"))
-        names = gmeta["attributes"]["rvcache"]["arrays"]
+        gpath = resolve(root, group, MANIFEST_NAME)
+        check_inside(fs, root, gpath, group)
+        try:
+            gmeta = parse_json(fs.cat_file(f"{gpath}/zarr.json"), f"{group}/zarr.json", CorruptionError)
+            names = [n for n in gmeta["attributes"]["rvcache"]["arrays"] if n in STORED_BY_NAME]
+        except FileNotFoundError:
+            raise CorruptionError(f"{url}: group {group} of the manifest is missing") from None
+        except (KeyError, TypeError) as e:
+            raise CorruptionError(f"{group}/zarr.json lacks the rvcache attributes ({e})") from None
         for name in names:
-            meta = json.loads(fs.cat_file(f"{gpath}/{name}/zarr.json"))
+            try:
+                meta = parse_json(fs.cat_file(f"{gpath}/{name}/zarr.json"), f"{group}/{name}/zarr.json",
+                                  CorruptionError)
+                lay = layout_from_metadata(name, meta, where=group)
+            except FileNotFoundError:
+                raise CorruptionError(f"{url}: {group}/{name}/zarr.json is missing") from None
             codecs.setdefault(name, _codec_name(meta))
             nbytes = int(fs.du(f"{gpath}/{name}"))
             stored[name] += nbytes
             total += nbytes
-            n = int(np.prod(meta["shape"]))
-            if meta["data_type"] == "string":
+            n = int(np.prod(lay.shape, dtype=np.int64))
+            if lay.dtype == object:
                 raw[name] += n * 4  # length prefixes; the text itself is counted below if read
             else:
-                raw[name] += n * np.dtype(meta["data_type"]).itemsize
+                raw[name] += n * lay.dtype.itemsize
         total += len(fs.cat_file(f"{gpath}/zarr.json"))
     arrays = tuple(ArrayBytes(n, stored[n], raw[n], codecs[n]) for n in sorted(stored, key=lambda n: -stored[n]))
     return CacheSummary(
-        url=url, format_version=str(spec.get("format_version")), source=str(spec.get("source")),
-        build_id=str(spec.get("build_id")), shape=shape, samples=manifest.num_rows,
+        url=url, format_version=spec["format_version"], source=spec["source"],
+        build_id=spec["build_id"], shape=shape, samples=manifest.num_rows,
         parts=len(set(cols["part_path"])), scenes=len(set(cols["scene"])),
         splits=dict(Counter(cols["split"])), variants=dict(Counter(cols["variant"])),
         keyframes=int(sum(cols["is_keyframe"])), objects=int(sum(cols["num_objects"])),
         max_objects=int(max(cols["num_objects"], default=0)), total_bytes=total,
-        contract_bytes_per_sample=_contract_bytes(shape.get("K", 5), shape.get("H", 0), shape.get("W", 0)),
+        contract_bytes_per_sample=_contract_bytes(K, H, W),
         arrays=arrays,
     )

@@ -58,11 +58,31 @@ def marker_name(part_id: str) -> str:
     return f"{PARTS_DIR}/{part_id}{COMMIT_SUFFIX}"
 
 
+# Object stores fail a share of requests (503 SlowDown, resets, timeouts): S3 access retries
+# with exponential backoff unless the storage options say otherwise. botocore ``retries``
+# (in ``config_kwargs``): 5xx, throttling and connection errors, "standard" = exponential
+# backoff with jitter. s3fs adds its own loop (S3FileSystem.retries = 5, a class attribute)
+# around each call including reading the body, which covers a reply cut mid-body when the
+# reader fetches byte ranges of shards.
+S3_RETRY_DEFAULTS: dict[str, Any] = {"max_attempts": 10, "mode": "standard"}
+
+
+def with_retry_defaults(url: str, storage_options: dict[str, Any] | None) -> dict[str, Any]:
+    """``storage_options`` plus the botocore retry config for s3:// URLs (given values win)."""
+    options = dict(storage_options or {})
+    if url.split("://", 1)[0] not in ("s3", "s3a"):
+        return options
+    config = dict(options.get("config_kwargs") or {})
+    config.setdefault("retries", dict(S3_RETRY_DEFAULTS))
+    options["config_kwargs"] = config
+    return options
+
+
 def cache_fs(url: str, storage_options: dict[str, Any] | None = None) -> tuple[Any, str]:
-    """(fsspec filesystem, root path without trailing '/') of a cache URL."""
+    """(fsspec filesystem, root path without trailing '/') of a cache URL (S3: with retries)."""
     if not isinstance(url, str) or not url:
         raise ConfigError(f"cache url: expected a non-empty string, got {url!r}")
-    fs, root = fsspec.core.url_to_fs(url, **dict(storage_options or {}))
+    fs, root = fsspec.core.url_to_fs(url, **with_retry_defaults(url, storage_options))
     return fs, root.rstrip("/") or "/"
 
 

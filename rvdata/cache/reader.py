@@ -26,6 +26,7 @@ from rvdata.cache.codecs import (
     STORED_ARRAYS,
     STORED_BY_NAME,
     ChunkLayout,
+    crc_ok,
     decode_chunk,
     entry_problem,
     layout_from_metadata,
@@ -250,7 +251,12 @@ class Cache:
         import zarr
 
         part, row = self._locate(i)
-        self._plan(part, row)  # zarr-python reads a missing chunk as fill values: refuse that first
+        # zarr-python reads a missing or short chunk as fill values: check every chunk first
+        shard, ranges, names = self._plan(part, row)
+        for name, blob in zip(names, self._read_ranges(ranges, part, row), strict=True):
+            if not crc_ok(blob):
+                raise CorruptionError(f"{part.where(row)}: chunk of array {name!r} (shard {shard}) "
+                                      "fails its crc32c checksum")
         stored: dict[str, Any] = {}
         try:
             for name in part.load_layouts():

@@ -2,11 +2,15 @@
 
 Checks, each problem reported with the file, part and sample it concerns:
 * rvcache.json: valid JSON, this reader's major version, the JSON Schema in schemas/;
-* manifest.parquet: columns and types, unique sample ids, rows 0..n-1 of each part;
-* manifest <-> parts: every listed part has its commit marker, whose group, rows and
-  sample count agree with the manifest, and its group with every stored array;
-* arrays: shape, dtype and chunk layout against the spec (K, H, W) and the part;
-* shards: present, shard index checksum, every chunk inside its file;
+* manifest.parquet: readable, columns and types, the rules of SPEC.md section 7 (part paths
+  inside the cache, unique sample ids and rows), rows 0..n-1 of each part;
+* manifest <-> parts: every listed part has its commit marker (itself checked as input),
+  whose group, rows, sample count and nbytes agree with the manifest and the storage, and
+  its group with every stored array and the attributes SPEC.md section 4 lists;
+* arrays: shape, dtype and chunk layout against the spec (K, H, W), the part and the
+  format's limits (the same checks the reader makes before it allocates anything);
+* shards: present, shard index checksum, every listed sample's chunk written, of a size
+  its array allows and inside its file;
 * --deep: every chunk's crc32c, decoded, and every sample through the reader against the
   contract (rvdata.contract.check_sample), its manifest row (num_objects), and stored
   derived arrays against their derivation (SPEC.md section 5).
@@ -20,19 +24,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from rvdata.cache.codecs import (
-    EMPTY_CHUNK,
     STORED_BY_NAME,
     crc_ok,
+    entry_problem,
     layout_from_metadata,
+    layout_problems,
     parse_shard_index,
     required_arrays,
-    stored_shape,
 )
-from rvdata.cache.layout import METADATA_NAME, cache_fs, join, marker_name
-from rvdata.cache.manifest import read_manifest_file
+from rvdata.cache.layout import (
+    METADATA_NAME,
+    cache_fs,
+    check_group_path,
+    check_inside,
+    join,
+    marker_name,
+    parse_json,
+    read_json,
+    resolve,
+)
+from rvdata.cache.manifest import manifest_problems, read_manifest_file
 from rvdata.errors import RVDataError, SchemaError
 
 logger = logging.getLogger(__name__)
@@ -85,43 +97,40 @@ def _schema_problems(doc: dict[str, Any]) -> list[str]:
 
 def validate_cache(url: str, *, deep: bool = False, storage_options: dict[str, Any] | None = None) -> ValidationReport:
     """Check the cache at ``url``; the report lists every problem found (ok when none)."""
+    from rvdata.cache.spec import check_metadata
+
     rep = ValidationReport(url=url, deep=deep)
     fs, root = cache_fs(url, storage_options)
-    from rvdata.cache.spec import check_version
-
     try:
-        spec = json.loads(fs.cat_file(join(root, METADATA_NAME)))
-        check_version(spec, METADATA_NAME)
+        spec = read_json(fs, join(root, METADATA_NAME))
     except FileNotFoundError:
         rep.add(f"{METADATA_NAME}: missing")
-        return rep
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        rep.add(f"{METADATA_NAME}: not valid JSON ({e})")
         return rep
     except SchemaError as e:
         rep.add(str(e))
         return rep
     for p in _schema_problems(spec):
         rep.add(p)
+    try:
+        K, H, W = check_metadata(spec, METADATA_NAME)
+    except SchemaError as e:
+        rep.add(str(e))
+        return rep
     rep.count("metadata files")
     try:
         manifest = read_manifest_file(fs, root)
     except FileNotFoundError:
         rep.add("manifest.parquet: missing (a build that has not finished?)")
         return rep
-    except (SchemaError, OSError, ValueError) as e:
-        rep.add(f"manifest.parquet: {e}")
+    except SchemaError as e:
+        rep.add(str(e))
         return rep
     cols = manifest.to_pydict()
     rep.count("manifest rows", manifest.num_rows)
-    ids = cols["sample_id"]
-    if len(set(ids)) != len(ids):
-        dup = sorted({s for s in ids if ids.count(s) > 1})[:5]
-        rep.add(f"manifest.parquet: duplicate sample_id {dup}")
-    try:
-        K, H, W = (int(spec["shape"][k]) for k in ("K", "H", "W"))
-    except (KeyError, TypeError, ValueError):
-        rep.add(f"{METADATA_NAME}: shape K, H, W missing")
+    problems = manifest_problems(cols, "manifest.parquet", limit=50)
+    for p in problems:
+        rep.add(p)
+    if problems:  # part paths or rows the reader refuses: nothing below is safe to follow
         return rep
     by_group: dict[str, list[int]] = {}
     for i, g in enumerate(cols["part_path"]):
@@ -133,44 +142,68 @@ def validate_cache(url: str, *, deep: bool = False, storage_options: dict[str, A
     return rep
 
 
+def _check_marker(fs: Any, root: str, part_id: str, group: str, n: int, sid_of: dict[int, str],
+                  gpath: str, rep: ValidationReport) -> None:
+    from rvdata.cache.writer import PartInfo
+
+    marker = join(root, marker_name(part_id))
+    try:
+        info = PartInfo.from_dict(read_json(fs, marker), where=marker_name(part_id))
+    except FileNotFoundError:
+        rep.add(f"part {part_id}: no commit marker {marker_name(part_id)} (part was never committed)")
+        return
+    except SchemaError as e:
+        rep.add(f"part {part_id}: commit marker unreadable ({e})")
+        return
+    rep.count("commit markers")
+    if info.group != group:
+        rep.add(f"part {part_id}: commit marker names group {info.group}, manifest {group} "
+                "(a build stopped between the marker and the manifest: rerun it)")
+        return
+    if info.num_samples != n:
+        rep.add(f"part {part_id}: commit marker has {info.num_samples} samples, manifest {n}")
+    if [r.get("sample_id") for r in info.rows] != [sid_of.get(r) for r in range(n)]:
+        rep.add(f"part {part_id}: commit marker rows differ from the manifest's")
+    try:
+        nbytes = sum(int(d.get("size") or 0) for d in fs.find(gpath, detail=True).values())
+    except FileNotFoundError:
+        return  # reported with the group
+    if nbytes and nbytes != info.nbytes:
+        rep.add(f"part {part_id}: {group} holds {nbytes} bytes, its commit marker says {info.nbytes}")
+
+
 def _check_part(fs: Any, root: str, group: str, idx: list[int], cols: dict[str, list[Any]],
                 khw: tuple[int, int, int], deep: bool, rep: ValidationReport) -> None:
     K, H, W = khw
-    parts = {cols["part"][i] for i in idx}
-    part_id = sorted(parts)[0]
-    if len(parts) > 1:
-        rep.add(f"manifest.parquet: part_path {group} is listed under parts {sorted(parts)}")
+    part_id = cols["part"][idx[0]]
     rows = [cols["row"][i] for i in idx]
     n = len(idx)
     if sorted(rows) != list(range(n)):
         rep.add(f"part {part_id}: manifest rows are {sorted(rows)[:10]}..., expected 0..{n - 1}")
     sid_of = {cols["row"][i]: cols["sample_id"][i] for i in idx}
-    # commit marker
-    marker = join(root, marker_name(part_id))
     try:
-        m = json.loads(fs.cat_file(marker))
-        if m.get("group") != group:
-            rep.add(f"part {part_id}: commit marker names group {m.get('group')}, manifest {group}")
-        if int(m.get("num_samples", -1)) != n:
-            rep.add(f"part {part_id}: commit marker has {m.get('num_samples')} samples, manifest {n}")
-        mids = [r.get("sample_id") for r in m.get("rows", [])]
-        if mids != [sid_of.get(r) for r in range(n)]:
-            rep.add(f"part {part_id}: commit marker rows differ from the manifest's")
-        rep.count("commit markers")
-    except FileNotFoundError:
-        rep.add(f"part {part_id}: no commit marker {marker_name(part_id)} (part was never committed)")
-    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, ValueError) as e:
-        rep.add(f"part {part_id}: commit marker unreadable ({e})")
-    gpath = join(root, group)
+        attempt = check_group_path(group, part_id, "manifest.parquet")
+        gpath = resolve(root, group, "manifest.parquet")
+        check_inside(fs, root, gpath, f"part {part_id}")
+    except SchemaError as e:
+        rep.add(str(e))
+        return
+    _check_marker(fs, root, part_id, group, n, sid_of, gpath, rep)
     try:
-        gmeta = json.loads(fs.cat_file(f"{gpath}/zarr.json"))
-        names = list(gmeta["attributes"]["rvcache"]["arrays"])
+        attrs = parse_json(fs.cat_file(f"{gpath}/zarr.json"), f"{group}/zarr.json")["attributes"]["rvcache"]
+        names = list(attrs["arrays"])
+        if not all(isinstance(x, str) for x in names):
+            raise TypeError(f"arrays {names!r} are not names")
     except FileNotFoundError:
         rep.add(f"part {part_id}: group {group} is missing")
         return
-    except (KeyError, TypeError, json.JSONDecodeError, UnicodeDecodeError) as e:
+    except (KeyError, TypeError, SchemaError) as e:
         rep.add(f"part {part_id}: {group}/zarr.json lacks the rvcache attributes ({e})")
         return
+    got = tuple(attrs.get(k) for k in ("part_id", "attempt", "num_samples", "K", "H", "W"))
+    if got != (part_id, attempt, max(rows) + 1, K, H, W):
+        rep.add(f"part {part_id}: group attributes (part_id, attempt, num_samples, K, H, W) = {got}, "
+                f"expected {(part_id, attempt, max(rows) + 1, K, H, W)}")
     for name in required_arrays(names):
         if name not in names:
             rep.add(f"part {part_id}: stored array {name!r} missing from {group}")
@@ -182,23 +215,24 @@ def _check_part(fs: Any, root: str, group: str, idx: list[int], cols: dict[str, 
             continue
         where = f"{group}/{name}"
         try:
-            meta = json.loads(fs.cat_file(f"{gpath}/{name}/zarr.json"))
+            meta = parse_json(fs.cat_file(f"{gpath}/{name}/zarr.json"), f"{where}/zarr.json")
             lay = layout_from_metadata(name, meta, where=f"part {part_id}: array")
         except FileNotFoundError:
             rep.add(f"{where}: zarr.json missing")
             continue
-        except (SchemaError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        except SchemaError as e:
             rep.add(f"{where}: {e}")
             continue
         rep.count("arrays")
-        want_dtype = np.dtype(object) if a.dtype == "str" else np.dtype(a.dtype)
-        if lay.dtype != want_dtype:
-            rep.add(f"{where}: dtype {lay.dtype}, expected {a.dtype}")
-        m_max = lay.shape[1] if a.per_object and len(lay.shape) > 1 else 0
-        want = (n, *stored_shape(a, K=K, H=H, W=W, M=m_max))
-        if lay.shape != want:
-            rep.add(f"{where}: shape {lay.shape}, expected {want}")
+        problems = layout_problems(lay, n=n, K=K, H=H, W=W)
+        if lay.samples_per_shard != attrs.get("samples_per_shard"):
+            problems.append(f"{lay.samples_per_shard} samples per shard, the group says "
+                            f"{attrs.get('samples_per_shard')}")
+        for p in problems:
+            rep.add(f"{where}: {p}")
+        if problems:
             continue
+        m_max = lay.shape[1] if a.per_object else 0
         if a.per_object and num_obj and m_max < max(num_obj):
             rep.add(f"{where}: {m_max} object rows, but a sample has {max(num_obj)} objects")
         _check_shards(fs, f"{gpath}/{name}", lay, n, part_id, sid_of, deep, rep)
@@ -212,26 +246,25 @@ def _check_shards(fs: Any, apath: str, lay: Any, n: int, part_id: str, sid_of: d
         where = f"part {part_id}: array {lay.name!r} shard {shard}"
         try:
             size = int(fs.size(path))
-            raw = fs.cat_file(path) if deep else fs.cat_file(path, start=0, end=lay.index_bytes)
+            raw = fs.cat_file(path) if deep else fs.cat_file(path, start=0, end=min(size, lay.index_bytes))
         except FileNotFoundError:
             rep.add(f"{where}: shard file missing ({path})")
+            continue
+        except IsADirectoryError:
+            rep.add(f"{where}: a folder where the shard file belongs ({path})")
             continue
         index = parse_shard_index(bytes(raw[: lay.index_bytes]), lay)
         rep.count("shards")
         if index is None:
-            rep.add(f"{where}: shard index fails its crc32c checksum")
+            rep.add(f"{where}: shard index fails its crc32c checksum or is truncated")
             continue
-        for j in range(S):
+        for j in range(min(S, n - shard * S)):
             row = shard * S + j
             off, nb = (int(x) for x in index[j])
-            if row >= n:
-                continue
             sample = f"sample {sid_of.get(row, '?')!r} (row {row})"
-            if off == EMPTY_CHUNK and nb == EMPTY_CHUNK:
-                rep.add(f"{where}: chunk of {sample} was never written")
-                continue
-            if off + nb > size or nb < 4:
-                rep.add(f"{where}: chunk of {sample} lies outside the {size}-byte shard file")
+            problem = entry_problem(off, nb, lay, size)
+            if problem is not None:
+                rep.add(f"{where}: chunk of {sample} {problem}")
                 continue
             if deep:
                 rep.count("chunks")
@@ -246,7 +279,11 @@ def _check_samples(url: str, storage_options: dict[str, Any] | None, khw: tuple[
     from rvdata.derive import DERIVED_KEYS, derive_sample, split_sample
 
     K, H, W = khw
-    cache = open_cache(url, **(storage_options or {}))
+    try:
+        cache = open_cache(url, **(storage_options or {}))
+    except RVDataError as e:
+        rep.add(str(e))
+        return
     ids = cache.manifest.column("sample_id").to_pylist()
     nobj = cache.manifest.column("num_objects").to_pylist()
     for i in range(len(cache)):

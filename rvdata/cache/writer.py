@@ -20,6 +20,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -35,10 +36,9 @@ from rvdata.cache.codecs import (
     zarr_serializer,
 )
 from rvdata.cache.layout import (
-    COMMIT_SUFFIX,
-    PARTS_DIR,
     atomic_write,
     cache_fs,
+    check_group_path,
     check_part_id,
     group_name,
     is_local,
@@ -46,7 +46,8 @@ from rvdata.cache.layout import (
     marker_name,
     new_attempt,
 )
-from rvdata.cache.manifest import CALLER_COLUMNS, check_row
+from rvdata.cache.limits import ATTEMPT_RE, MAX_OBJECTS, MAX_PART_SAMPLES, MAX_SAMPLES_PER_SHARD
+from rvdata.cache.manifest import CALLER_COLUMNS, COLUMN_NAMES, check_row
 from rvdata.contract import FORMAT_NAME, FORMAT_VERSION, check_sample
 from rvdata.derive import (
     DERIVED_KEYS,
@@ -88,18 +89,50 @@ class PartInfo:
 
     @staticmethod
     def from_dict(d: dict[str, Any], where: str = "commit marker") -> PartInfo:
+        """A commit marker, checked as untrusted input: its group is this part's attempt inside
+        the cache, its rows are full manifest rows 0..n-1 of this part (they are copied into
+        manifests by later builds), and every count is within the format's limits."""
         from rvdata.cache.spec import check_version
 
         check_version(d, where)
         try:
-            return PartInfo(
-                part_id=str(d["part_id"]), num_samples=int(d["num_samples"]),
-                content_hash=str(d["content_hash"]), nbytes=int(d["nbytes"]),
-                rows=tuple(dict(r) for r in d["rows"]), group=str(d["group"]),
-                attempt=str(d["attempt"]), samples_per_shard=int(d["samples_per_shard"]),
+            info = PartInfo(
+                part_id=d["part_id"], num_samples=d["num_samples"], content_hash=d["content_hash"],
+                nbytes=d["nbytes"], rows=tuple(dict(r) for r in d["rows"]), group=d["group"],
+                attempt=d["attempt"], samples_per_shard=d["samples_per_shard"],
             )
         except (KeyError, TypeError, ValueError) as e:
             raise SchemaError(f"{where}: malformed commit marker ({type(e).__name__}: {e})") from None
+        info.check(where)
+        return info
+
+    def check(self, where: str) -> None:
+        """SchemaError naming the marker and the field that breaks SPEC.md section 1."""
+        try:
+            check_part_id(self.part_id)
+        except ConfigError as e:
+            raise SchemaError(f"{where}: {e}") from None
+        if not isinstance(self.attempt, str) or not ATTEMPT_RE.match(self.attempt):
+            raise SchemaError(f"{where}: attempt {self.attempt!r} is not 12 hex digits")
+        check_group_path(self.group, self.part_id, where)
+        if self.group != group_name(self.part_id, self.attempt):
+            raise SchemaError(f"{where}: group {self.group!r} is not attempt {self.attempt!r}'s")
+        for name, lo, hi in (("num_samples", 0, MAX_PART_SAMPLES), ("nbytes", 0, 2**62),
+                             ("samples_per_shard", 1, MAX_SAMPLES_PER_SHARD)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise SchemaError(f"{where}: {name} {v!r} is not an integer in [{lo}, {hi}]")
+        if not isinstance(self.content_hash, str) or not re.fullmatch(r"[0-9a-f]{32}", self.content_hash):
+            raise SchemaError(f"{where}: content_hash {self.content_hash!r} is not 32 hex digits")
+        if len(self.rows) != self.num_samples:
+            raise SchemaError(f"{where}: {len(self.rows)} rows for {self.num_samples} samples")
+        for i, r in enumerate(self.rows):
+            row = check_row(r, columns=COLUMN_NAMES, where=f"{where} row {i}")
+            got = (row["row"], row["part"], row["part_path"])
+            if got != (i, self.part_id, self.group) or not 0 <= row["num_objects"] <= MAX_OBJECTS:
+                raise SchemaError(f"{where} row {i}: (row, part, part_path) = {got}, num_objects "
+                                  f"{row['num_objects']}; expected ({i}, {self.part_id!r}, "
+                                  f"{self.group!r}) and 0..{MAX_OBJECTS} objects")
 
 
 def _shape_from(sensor: Any, spec: dict[str, Any] | None) -> tuple[int | None, int, int]:
@@ -374,30 +407,3 @@ class PartWriter:
             for i, v in enumerate(self._objects[a.name]):
                 block[i, : len(v)] = v
             self._create(a, n, chunk)[:] = block
-
-
-def list_committed_parts(
-    cache_url: str, storage_options: dict[str, Any] | None = None
-) -> dict[str, PartInfo]:
-    """Every committed part (old and new) by id, from the commit markers; no manifest needed."""
-    fs, root = cache_fs(cache_url, storage_options)
-    parts_dir = join(root, PARTS_DIR)
-    fs.invalidate_cache()
-    try:
-        names = fs.ls(parts_dir, detail=False)
-    except FileNotFoundError:
-        return {}
-    markers = sorted(p for p in names if p.rstrip("/").endswith(COMMIT_SUFFIX))
-    if not markers:
-        return {}
-    blobs = fs.cat(markers) if len(markers) > 1 else {markers[0]: fs.cat_file(markers[0])}
-    out: dict[str, PartInfo] = {}
-    for path in markers:
-        raw = blobs[path] if path in blobs else fs.cat_file(path)
-        try:
-            doc = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise SchemaError(f"{path}: commit marker is not valid JSON ({e})") from None
-        info = PartInfo.from_dict(doc, where=path)
-        out[info.part_id] = info
-    return dict(sorted(out.items()))
