@@ -60,7 +60,7 @@ def run(prog: str, commands: tuple[str, ...], package: str, argv: list[str] | No
             traceback.print_exc()
         first = str(e).strip().splitlines()[0] if str(e).strip() else ""
         print(f"{prog}: unexpected error: {type(e).__name__}: {first[:500]} "
-              f"(a bug; rerun with --debug for the traceback)", file=sys.stderr)
+              f"(rerun with --debug for the traceback)", file=sys.stderr)
         return 3
 
 

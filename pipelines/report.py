@@ -182,5 +182,8 @@ def write_report(report: BuildReport, storage_options: Mapping[str, Any] | None 
 
 def read_report(cache_url: str, storage_options: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The build report of a cache as a dict (for tests and tools)."""
-    with fsspec.open(report_url(cache_url), "rb", **dict(storage_options or {})) as f:
+    from rvdata.cache.layout import with_retry_defaults
+
+    url = report_url(cache_url)
+    with fsspec.open(url, "rb", **with_retry_defaults(url, dict(storage_options or {}))) as f:
         return json.loads(f.read())

@@ -16,8 +16,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-import fsspec
-
 from pipelines.tasks import STORAGE_FULL_ERRNOS
 from rvdata.errors import ConfigError, RVDataError
 
@@ -65,7 +63,9 @@ class CacheState:
 
 
 def _fs(url: str, storage: Mapping[str, Any]) -> tuple[Any, str]:
-    return fsspec.core.url_to_fs(url, **dict(storage))
+    from rvdata.cache.layout import cache_fs
+
+    return cache_fs(url, dict(storage))  # S3: with retries (layout.S3_RETRY_DEFAULTS)
 
 
 def inspect_cache_dir(url: str, storage: Mapping[str, Any]) -> CacheState:

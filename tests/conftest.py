@@ -15,4 +15,5 @@ pytest_plugins = [
     "tests.fixtures.s3",
     "tests.fixtures.cache",
     "tests.fixtures.ray",
+    "tests.fixtures.faults",
 ]
