@@ -7,6 +7,20 @@ than half a beam spacing beyond the outermost beams, closer than min_range_m, or
 non-finite are dropped. Several points in one cell: the smallest r wins, exact ties go to
 the lower point index.
 
+Laser rows (native images of sweeps that record the laser, DESIGN.md "Native images"): a
+caller may give each point's row (``rows``, -1 = none); such a point takes that row
+whatever its elevation (so the vertical-field limit does not apply to it), the others the
+nearest-elevation row.
+
+Neighbour columns (native images with ``native_collisions = "neighbour"``): after the
+winners are chosen, each point that lost its cell (in the FOV and range limits) tries the
+neighbour column of its row on the side of its exact column coordinate
+c = (theta + pi) / (2 pi) * W (right, col + 1, when c - floor(c) >= 0.5, else left,
+col - 1, both mod W), then the other neighbour; a try succeeds only in a cell that is
+still empty, and several points trying one cell go to the smallest r (ties: the lower
+point index). One pass per side: all first tries, then all second tries. A moved point
+keeps its own r / theta / phi: its column is then off by one from its azimuth.
+
 All geometry is evaluated in float64 (the semantics above are defined in float64; float64
 sqrt/atan2 are cheap here, the cost of a projection is memory traffic), with the
 temporaries reused in place: a 35k-point sweep used to spend more time in page faults of
@@ -56,6 +70,10 @@ class CellWinners:
     cells: NDArray[np.int64]  # (n,) ascending
     winners: NDArray[np.int64]  # (n,)
     num_kept: int  # input points inside the FOV and range limits (winners or not)
+    num_nonfinite: int  # input points dropped: a non-finite coordinate
+    num_too_close: int  # ... r < min_range_m
+    num_out_of_fov: int  # ... beyond the vertical field (nearest-elevation rows only)
+    num_moved: int  # losers of a cell that won a free neighbour column (neighbour rule)
     point_cell: NDArray[np.int64] | None  # (N,) flat cell of every input point, -1 if dropped
     r: NDArray[np.float64]  # (n,)
     theta: NDArray[np.float64]  # (n,)
@@ -198,13 +216,17 @@ def project_winners(
     *,
     min_range_m: float | None = None,
     with_point_cell: bool = False,
+    rows: NDArray[np.int64] | None = None,
+    neighbour: bool = False,
 ) -> CellWinners:
-    """Project (N, >=3) points, given in the viewpoint's frame: the winner of every filled cell."""
+    """Project (N, >=3) points, given in the viewpoint's frame: the winner of every filled cell.
+    ``rows`` (N,): laser rows, -1 where the point has none; ``neighbour``: losers move to a
+    free neighbour column (both in the module docstring)."""
     p = np.asarray(points_xyz)
     if p.ndim != 2 or p.shape[1] < 3:
         raise ValueError(f"points must be (N, 3), got {p.shape}")
     return project_coords(p[:, 0], p[:, 1], p[:, 2], spec, min_range_m=min_range_m,
-                          with_point_cell=with_point_cell)
+                          with_point_cell=with_point_cell, rows=rows, neighbour=neighbour)
 
 
 def project_coords(
@@ -215,6 +237,8 @@ def project_coords(
     *,
     min_range_m: float | None = None,
     with_point_cell: bool = False,
+    rows: NDArray[np.int64] | None = None,
+    neighbour: bool = False,
 ) -> CellWinners:
     """As project_winners, for points given as three (N,) coordinate arrays (any float dtype)."""
     h, w = spec.shape
@@ -230,16 +254,29 @@ def project_coords(
     z[:] = z_m
     r, theta, phi = _spherical_xyz(x, y, z, theta)
     _beam_rows_into(phi, spec, cell, z)  # cell holds the row for now
+    finite = np.isfinite(r)
+    finite &= np.isfinite(theta)
     with np.errstate(invalid="ignore"):
         keep = r >= min_r  # False for NaN
-    keep &= cell >= 0
-    keep &= r != np.inf
-    keep &= np.isfinite(theta)
+    keep &= finite
+    num_nonfinite = n - int(np.count_nonzero(finite))
+    num_too_close = n - num_nonfinite - int(np.count_nonzero(keep))
+    if rows is not None:
+        laser = np.asarray(rows)
+        if laser.shape != (n,):
+            raise ValueError(f"rows must be ({n},), got {laser.shape}")
+        if n and int(laser.max()) >= h:
+            raise ValueError(f"rows must be < H = {h}, got {int(laser.max())}")
+        np.copyto(cell, laser, where=laser >= 0)
+    in_fov = cell >= 0
+    num_out_of_fov = int(np.count_nonzero(keep)) - int(np.count_nonzero(in_fov & keep))
+    keep &= in_fov
     # col = floor((theta + pi) * W / 2pi); the value is >= 0 so the cast floors.
     scaled = np.add(theta, np.pi, out=z)
     scaled *= w / (2.0 * np.pi)
     with np.errstate(invalid="ignore"):
         np.copyto(tmp, scaled, casting="unsafe")  # garbage for NaN, dropped below
+    right_first = np.mod(scaled, 1.0) >= 0.5 if neighbour else None
     np.putmask(tmp, tmp >= w, 0)  # theta + pi rounds up to 2 pi only for theta just below pi
     cell *= w
     cell += tmp
@@ -263,11 +300,24 @@ def project_coords(
     if with_point_cell:
         point_cell = cell.copy()
         np.putmask(point_cell, drop, -1)
+    num_moved = 0
+    if right_first is not None:
+        moved_to = _neighbour_columns(cell, r, keep, winners, right_first, best_i, w)
+        num_moved = len(moved_to)
+        if num_moved:
+            cells = np.flatnonzero(best_i[:P] != _NO_POINT)
+            winners = best_i[cells]
+            if point_cell is not None:
+                point_cell[best_i[moved_to]] = moved_to
     return CellWinners(
         shape=(h, w),
         cells=cells,
         winners=winners,
         num_kept=int(n - np.count_nonzero(drop)),
+        num_nonfinite=num_nonfinite,
+        num_too_close=num_too_close,
+        num_out_of_fov=num_out_of_fov,
+        num_moved=num_moved,
         point_cell=point_cell,
         r=r[winners],
         theta=theta[winners],
@@ -275,14 +325,55 @@ def project_coords(
     )
 
 
+def _neighbour_columns(
+    cell: NDArray[np.int64],
+    r: NDArray[np.float64],
+    keep: NDArray[np.bool_],
+    winners: NDArray[np.int64],
+    right_first: NDArray[np.bool_],
+    best_i: NDArray[np.int64],
+    w: int,
+) -> NDArray[np.int64]:
+    """The neighbour-column rule (module docstring) on the winners in best_i (updated in
+    place) -> the flat cells that moved points won."""
+    lost = keep.copy()
+    lost[winners] = False
+    losers = np.flatnonzero(lost)
+    won: list[NDArray[np.int64]] = []
+    if losers.size == 0:
+        return np.zeros(0, np.int64)
+    row, col = np.divmod(cell[losers], w)
+    first = np.where(right_first[losers], 1, -1)
+    for sign in (1, -1):  # the nearer side first, then the other
+        target = row * w + (col + sign * first) % w
+        free = best_i[target] == _NO_POINT
+        cand, at = losers[free], target[free]
+        if cand.size:
+            order = np.lexsort((cand, r[cand], at))  # by cell, then r, then point index
+            at_sorted = at[order]
+            head = np.ones(len(order), bool)
+            head[1:] = at_sorted[1:] != at_sorted[:-1]
+            best_i[at_sorted[head]] = cand[order[head]]
+            won.append(at_sorted[head])
+            moved = np.zeros(len(r), bool)
+            moved[cand[order[head]]] = True
+            still = ~moved[losers]
+            losers, row, col, first = losers[still], row[still], col[still], first[still]
+            if losers.size == 0:
+                break
+    return np.concatenate(won) if won else np.zeros(0, np.int64)
+
+
 def project(
     points_xyz: ArrayLike,
     spec: SensorSpec,
     *,
     min_range_m: float | None = None,
+    rows: NDArray[np.int64] | None = None,
 ) -> RangeImage:
-    """Project (N, 3) points, given in the viewpoint's frame, into spec's range image."""
-    wins = project_winners(points_xyz, spec, min_range_m=min_range_m, with_point_cell=True)
+    """Project (N, 3) points, given in the viewpoint's frame, into spec's range image
+    (``rows``: laser rows, -1 where none; see the module docstring)."""
+    wins = project_winners(points_xyz, spec, min_range_m=min_range_m, with_point_cell=True, rows=rows)
     h, w = spec.shape
     return RangeImage(
         point_index=wins.paint(wins.winners, np.int32, -1).reshape(h, w),

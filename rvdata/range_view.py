@@ -1,7 +1,10 @@
 """Frames -> samples of the cache contract: multi-sweep range images, warps, cell labels.
 
 Per sweep k the native range image (its own viewpoint) gives the stored float32 arrays
-range_m, azimuth_rad, elevation_rad and intensity and point_index. The point of a cell is
+range_m, azimuth_rad, elevation_rad and intensity and point_index. Its rows follow the
+spec's ``native_rows`` rule: with "laser", a point whose sweep records its laser (a finite
+ring, column 4) takes row H-1-ring, a point without one (ring NaN) the nearest-elevation
+row; augmented sweeps are moved points and always take nearest-elevation rows. The point of a cell is
 the *canonical* point ``spherical_to_xyz`` of those float32 values (rvdata/derive.py), so
 that everything in a sample is a function of what the cache stores:
 
@@ -27,6 +30,7 @@ Notation: K: sweeps, H x W: range image, P = H * W, n: filled cells, M: objects.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -58,11 +62,56 @@ class SweepImage:
     cells: NDArray[np.int64]  # (n,) filled cells, ascending
     xyz: NDArray[np.float32]  # (n, 3) canonical points of the filled cells
     num_points: int  # rows of the raw sweep
+    loss: NativeLoss  # where the sweep's points went
 
 
-def native_image(points_sensor: NDArray[np.float32], spec: SensorSpec) -> SweepImage:
-    """(N, 5) raw rows of a sweep in its own frame -> its native range image."""
-    wins = project_winners(points_sensor, spec)
+@dataclass(frozen=True)
+class NativeLoss:
+    """Points of one sweep and where the native projection put them (kept + dropped = points)."""
+
+    points: int
+    kept: int  # winners of a cell
+    laser_rows: int  # kept points whose row came from their laser
+    dropped_nonfinite: int
+    dropped_too_close: int  # r < min_range_m (no-returns of sensors that write every firing)
+    dropped_out_of_fov: int  # beyond the vertical field (nearest-elevation rows only)
+    dropped_collision: int  # lost their cell to a nearer point (and found no free neighbour)
+    moved_to_neighbour: int  # kept in a neighbour column (native_collisions = "neighbour")
+
+    @property
+    def kept_fraction_of_returns(self) -> float:
+        """kept / points at or beyond min_range_m (1.0 for a sweep without such points)."""
+        returns = self.points - self.dropped_nonfinite - self.dropped_too_close
+        return self.kept / returns if returns else 1.0
+
+
+def laser_rows(points_sensor: NDArray[np.float32], spec: SensorSpec) -> NDArray[np.int64]:
+    """(N,) native row H-1-ring of each point from its ring (column 4), -1 where the ring is
+    NaN (not recorded). Raises ValueError for a finite ring that is not a whole number in
+    [0, H)."""
+    ring = np.asarray(points_sensor[:, 4], np.float64)
+    h = spec.height
+    recorded = np.isfinite(ring)
+    if recorded.all():
+        bad = (ring < 0) | (ring > h - 1) | (ring != np.floor(ring))
+    else:
+        bad = recorded & ((ring < 0) | (ring > h - 1) | (ring != np.floor(ring)))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"point {i} has ring {ring[i]!r}: expected a whole number in 0..{h - 1} "
+                         f"(sensor {spec.name!r} has {h} lasers) or NaN for none")
+    rows = np.full(len(ring), -1, np.int64)
+    np.subtract(h - 1, ring, out=rows, where=recorded, casting="unsafe")
+    return rows
+
+
+def native_image(points_sensor: NDArray[np.float32], spec: SensorSpec, *, moved: bool = False) -> SweepImage:
+    """(N, 5) raw rows of a sweep in its own frame -> its native range image (rows by the
+    spec's native_rows rule; ``moved`` points, as an augmented sweep's, by nearest elevation;
+    cell losers by the spec's native_collisions rule, augmented sweeps included)."""
+    use_laser = spec.native_rows == "laser" and not moved
+    rows = laser_rows(points_sensor, spec) if use_laser else None
+    wins = project_winners(points_sensor, spec, rows=rows, neighbour=spec.native_collisions == "neighbour")
     r32 = wins.r.astype(np.float32)
     th32 = wins.theta.astype(np.float32)
     ph32 = wins.phi.astype(np.float32)
@@ -76,6 +125,16 @@ def native_image(points_sensor: NDArray[np.float32], spec: SensorSpec) -> SweepI
         # float32 ufuncs are elementwise-exact, so the filled cells alone give derive's points
         xyz=spherical_to_xyz(r32, th32, ph32),
         num_points=len(points_sensor),
+        loss=NativeLoss(
+            points=len(points_sensor),
+            kept=len(wins.cells),
+            laser_rows=0 if rows is None else int(np.count_nonzero(rows[wins.winners] >= 0)),
+            dropped_nonfinite=wins.num_nonfinite,
+            dropped_too_close=wins.num_too_close,
+            dropped_out_of_fov=wins.num_out_of_fov,
+            dropped_collision=wins.num_kept - len(wins.cells),
+            moved_to_neighbour=wins.num_moved,
+        ),
     )
 
 
@@ -210,6 +269,34 @@ class BuilderStats:
     warp_computed: int = 0
     warp_reused: int = 0
     warp_pose_mismatch: int = 0  # cached warp recomputed: the moved points differed
+    # native loss over the distinct un-augmented sweeps built (each sweep counted once)
+    native_sweeps: int = 0
+    native_points: int = 0
+    native_kept: int = 0
+    native_laser_rows: int = 0
+    native_dropped_nonfinite: int = 0
+    native_dropped_too_close: int = 0
+    native_dropped_out_of_fov: int = 0
+    native_dropped_collision: int = 0
+    native_moved_to_neighbour: int = 0
+    native_worst_kept_fraction: float = 1.0  # lowest kept / points >= min_range_m of a sweep
+
+    def count_native(self, loss: NativeLoss) -> None:
+        self.native_sweeps += 1
+        self.native_points += loss.points
+        self.native_kept += loss.kept
+        self.native_laser_rows += loss.laser_rows
+        self.native_dropped_nonfinite += loss.dropped_nonfinite
+        self.native_dropped_too_close += loss.dropped_too_close
+        self.native_dropped_out_of_fov += loss.dropped_out_of_fov
+        self.native_dropped_collision += loss.dropped_collision
+        self.native_moved_to_neighbour += loss.moved_to_neighbour
+        self.native_worst_kept_fraction = min(self.native_worst_kept_fraction, loss.kept_fraction_of_returns)
+
+    def native_counters(self) -> dict[str, float]:
+        """The native-loss counters (for the build report)."""
+        return {k.removeprefix("native_"): v for k, v in dataclasses.asdict(self).items()
+                if k.startswith("native_") and k not in ("native_computed", "native_reused")}
 
 
 @dataclass
@@ -249,9 +336,11 @@ class SampleBuilder:
         self.share_work = share_work
         self.stats = BuilderStats()
         self._shared = _SharedWork(capacity=2 * config.num_sweeps)
+        self._counted: set[tuple[str, int]] = set()  # sweeps whose native loss is counted
+        self._counted_scene = ""
 
     # -- shared work ------------------------------------------------------------------
-    def _image(self, frame: Frame, k: int, shared: bool) -> SweepImage:
+    def _image(self, frame: Frame, k: int, shared: bool, moved: bool) -> SweepImage:
         pts = frame.points_sensor[k]
         key = (frame.scene, frame.sweep_indices[k])
         if shared:
@@ -259,8 +348,19 @@ class SampleBuilder:
             if img is not None and img.num_points == len(pts):
                 self.stats.native_reused += 1
                 return img
-        img = native_image(pts, self.spec)
+        try:
+            img = native_image(pts, self.spec, moved=moved)
+        except ValueError as e:
+            raise InputError(f"frame {frame.source_frame_id}, sweep {frame.sweep_indices[k]} "
+                             f"(t = {int(frame.sweep_timestamps_us[k])} us): {e}", scene=frame.scene) from None
         self.stats.native_computed += 1
+        if not moved:
+            if frame.scene != self._counted_scene:  # scenes come one after another
+                self._counted.clear()
+                self._counted_scene = frame.scene
+            if key not in self._counted:
+                self._counted.add(key)
+                self.stats.count_native(img.loss)
         if shared:
             self._shared.images[key] = img
         return img
@@ -318,8 +418,9 @@ class SampleBuilder:
         H, W = spec.shape
         P = H * W
         aug = np.asarray(frame.augmentation, np.float64)
-        shared = self.share_work and not np.any(aug)
-        images = [self._image(frame, k, shared) for k in range(K)]
+        moved = bool(np.any(aug))
+        shared = self.share_work and not moved
+        images = [self._image(frame, k, shared, moved) for k in range(K)]
         poses = np.asarray(frame.current_SE3_sensor, np.float64)
         warp_m, cur_m = pair_transforms(poses)
 

@@ -1,15 +1,27 @@
-"""LiDAR sensor specs: the range image is H beams (row 0 = highest) by W azimuth columns."""
+"""LiDAR sensor specs: the range image is H beams (row 0 = highest) by W azimuth columns.
+
+``native_rows`` says how a sweep's own (native) image picks rows: ``"laser"`` = the laser
+that fired the point where the sweep records it (ring r -> row H-1-r), nearest elevation for
+points without one; ``"elevation"`` = nearest elevation for every point (rvcache 1.x).
+Moved points (warps, current maps, augmented sweeps) always use nearest elevation.
+``native_collisions`` says what happens to a native point that loses its cell: ``"drop"``
+(rvcache 1.x), or ``"neighbour"``: it moves to the nearer free neighbour column of its row
+(rvdata.projection). A spec read from JSON without these keys is a 1.x spec.
+"""
 
 from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from rvdata.errors import ConfigError
+
+NativeRows = Literal["laser", "elevation"]
+NativeCollisions = Literal["drop", "neighbour"]
 
 
 @dataclass(frozen=True)
@@ -18,6 +30,8 @@ class SensorSpec:
     elevations_deg: tuple[float, ...]  # sorted descending: row 0 is the highest beam
     width: int
     min_range_m: float = 1.0
+    native_rows: NativeRows = "laser"
+    native_collisions: NativeCollisions = "drop"
 
     def __post_init__(self) -> None:
         el = tuple(float(e) for e in self.elevations_deg)
@@ -30,6 +44,12 @@ class SensorSpec:
             raise ConfigError(f"sensor {self.name!r}: width must be positive, got {self.width}")
         if not self.min_range_m >= 0:
             raise ConfigError(f"sensor {self.name!r}: min_range_m must be >= 0")
+        if self.native_rows not in ("laser", "elevation"):
+            raise ConfigError(f"sensor {self.name!r}: native_rows must be 'laser' or 'elevation', "
+                              f"got {self.native_rows!r}")
+        if self.native_collisions not in ("drop", "neighbour"):
+            raise ConfigError(f"sensor {self.name!r}: native_collisions must be 'drop' or 'neighbour', "
+                              f"got {self.native_collisions!r}")
 
     @property
     def height(self) -> int:
@@ -49,6 +69,8 @@ class SensorSpec:
             "elevations_deg": list(self.elevations_deg),
             "width": self.width,
             "min_range_m": self.min_range_m,
+            "native_rows": self.native_rows,
+            "native_collisions": self.native_collisions,
         }
 
     @staticmethod
@@ -59,6 +81,8 @@ class SensorSpec:
                 elevations_deg=tuple(d["elevations_deg"]),
                 width=int(d["width"]),
                 min_range_m=float(d.get("min_range_m", 1.0)),
+                native_rows=d.get("native_rows", "elevation"),  # absent: an rvcache 1.x spec
+                native_collisions=d.get("native_collisions", "drop"),
             )
         except KeyError as e:
             raise ConfigError(f"sensor spec: missing key {e.args[0]!r}") from None

@@ -210,13 +210,15 @@ def frame_from_points(
     scene: str = "scene-hand",
     sweep_indices: tuple[int, ...] | None = None,
 ) -> Frame:
-    """A frame from hand-made sweeps: K arrays of (N_k, 3 or 5) points and (K, 4, 4) poses."""
+    """A frame from hand-made sweeps: K arrays of (N_k, 3 or 5) points and (K, 4, 4) poses.
+    (N_k, 3) points get intensity 0 and ring NaN (no laser recorded: nearest-elevation rows)."""
     k = len(points_sensor)
     pts = []
     for p in points_sensor:
         p = np.asarray(p, np.float32)
         if p.shape[1] == 3:
-            p = np.concatenate([p, np.zeros((len(p), 2), np.float32)], axis=1)
+            p = np.concatenate([p, np.zeros((len(p), 1), np.float32), np.full((len(p), 1), np.nan, np.float32)],
+                               axis=1)
         pts.append(p)
     b = np.zeros((0, 7)) if boxes is None else np.asarray(boxes, float).reshape(-1, 7)
     m = len(b)

@@ -208,7 +208,10 @@ def _cdr_stamp_ns(buf: bytes | memoryview) -> int:
 
 @dataclass(frozen=True)
 class PointFieldNames:
-    """Which message fields make the five columns; "" for intensity/ring means zeros."""
+    """Which message fields make the five columns. Intensity "" means zeros. The laser field
+    (``ring``: uint16 in Velodyne / Ouster ROS 2 drivers, optional in foxglove.PointCloud) is
+    optional: "" or a cloud without that field gives ring NaN (no laser recorded: native rows
+    by nearest elevation)."""
 
     x: str = "x"
     y: str = "y"
@@ -238,8 +241,10 @@ def _columns(data: bytes | memoryview, n: int, stride: int, fields: list[tuple[s
     by_name = {f[0]: f for f in fields}
     end = ">" if big_endian else "<"
     formats, offsets, cols = [], [], []
-    for col in names.columns():
+    for i_col, col in enumerate(names.columns()):
         if col == "" and col not in by_name:
+            continue
+        if i_col == 4 and col not in by_name:  # no laser field: ring NaN
             continue
         if col not in by_name:
             raise DecodeError(f"unknown point layout: no field {col!r} ({_layout_str(fields, stride)})")
@@ -255,6 +260,8 @@ def _columns(data: bytes | memoryview, n: int, stride: int, fields: list[tuple[s
         offsets.append(off)
         cols.append(col)
     out = np.zeros((n, 5), np.float32)
+    if len(cols) < 5 and names.ring not in cols:
+        out[:, 4] = np.nan
     if n == 0:
         return out
     if formats == ["<f4"] * 5 and offsets == [0, 4, 8, 12, 16] and stride == 20:

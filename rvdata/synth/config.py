@@ -22,7 +22,14 @@ class SynthConfig:
     keyframe_every: int = 10  # keyframes at 2 Hz
     timestamp_jitter_us: int = 3000  # uniform +- jitter of non-keyframe sweeps
     dropped_sweep_rate: float = 0.015  # fraction of non-keyframe sweeps missing from the log
-    firings_per_sweep: int | None = None  # None: 1086 for hdl32, 2048 for lidar64
+    firings_per_sweep: int | None = None  # None: 1085 for hdl32 (nuScenes: 1,084-1,086), 2048 for lidar64
+    firing_spread: int = 1  # firings per sweep vary uniformly by +- this
+    azimuth_jitter_steps: float = 0.05  # std of each firing's azimuth noise, in firing steps
+    # calibration (rvdata.synth.lidar.LaserOptics.spread): optical centres from -this (highest
+    # laser) to +this (lowest) above the origin, true elevations from -this to +this deg off
+    # nominal; together they give near points nuScenes' parallax (tests/rvdata/test_synth.py)
+    optical_offset_m: float = 0.045
+    elevation_error_deg: float = 0.3
     max_range_m: float = 80.0
     range_noise_m: float = 0.02
     dropout_rate: float = 0.02  # random missing returns
@@ -54,6 +61,10 @@ class SynthConfig:
                 raise ConfigError(f"synth.{key}: bad range {(lo, hi)!r}")
         if not self.block_size_m >= 60:
             raise ConfigError(f"synth.block_size_m: expected >= 60, got {self.block_size_m!r}")
+        if not (self.firing_spread >= 0 and self.azimuth_jitter_steps >= 0 and 0 <= self.optical_offset_m < 0.5
+                and 0 <= self.elevation_error_deg < 0.6):
+            raise ConfigError("synth: firing_spread and azimuth_jitter_steps must be >= 0, "
+                              "optical_offset_m in [0, 0.5), elevation_error_deg in [0, 0.6)")
         if not (self.max_range_m > 0 and self.range_noise_m >= 0):
             raise ConfigError("synth: max_range_m must be > 0 and range_noise_m >= 0")
 
@@ -76,7 +87,7 @@ class SynthConfig:
     def firings(self) -> int:
         if self.firings_per_sweep is not None:
             return self.firings_per_sweep
-        return 1086 if self.sensor == "hdl32" else 2048
+        return 1085 if self.sensor == "hdl32" else 2048
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

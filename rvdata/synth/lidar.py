@@ -4,8 +4,16 @@ Rays: H beams (the sensor spec's elevations) x F firings spread over one revolut
 Each ray takes the nearest hit among the analytic ground (z = 0) and the boxes; boxes are
 culled by distance, azimuth window and elevation window before a vectorised slab test.
 Returns are then degraded as a real sensor's: range noise, random and range/reflectivity
-dependent dropouts, no return beyond max range, rays blocked by the ego's own body give
-no point. Intensity follows reflectivity, incidence angle and range.
+dependent dropouts, no return beyond max range. Intensity follows reflectivity, incidence
+angle and range, as integers 0..255.
+
+Like a real nuScenes LIDAR_TOP sweep (measured on v1.0-mini, see tests/rvdata/test_synth.py):
+every firing is written, 32 points per firing in firing order, no-returns included (the
+ray's optical centre, within 1 m of the origin, intensity 0; rays blocked by the ego's own
+body are no-returns too); the number of firings varies by a few from sweep to sweep and
+their azimuths jitter; each laser's optical centre sits a few centimetres above or below
+the frame origin (``LaserOptics``), so near points lie off their laser's nominal elevation
+as seen from the origin (the parallax that makes nearest-elevation rows misplace them).
 
 Notation: H: beams, F: firings, N: boxes, P: points.
 """
@@ -40,12 +48,51 @@ class CastBoxes:
 
 
 @dataclass(frozen=True)
+class LaserOptics:
+    """Where the lasers really are (row order: row 0 = the highest beam): optical_z_m (H,)
+    each beam's optical centre above the sensor frame's origin along its z axis;
+    elevation_offset_rad (H,) each beam's true elevation minus the spec's nominal one
+    (calibration); firings vary per sweep uniformly by +- firing_spread around the nominal
+    count; each firing's azimuth gets normal noise of azimuth_jitter_steps firing steps.
+    ``ideal`` is a textbook sensor."""
+
+    optical_z_m: NDArray[np.float64]
+    elevation_offset_rad: NDArray[np.float64]
+    firing_spread: int = 0
+    azimuth_jitter_steps: float = 0.0
+
+    @staticmethod
+    def ideal(height: int) -> LaserOptics:
+        return LaserOptics(np.zeros(height), np.zeros(height))
+
+    @staticmethod
+    def spread(height: int, offset_m: float, elevation_error_deg: float, *, block_error_deg: float = 0.5,
+               firing_spread: int = 1, azimuth_jitter_steps: float = 0.05) -> LaserOptics:
+        """A smooth calibration over the beams, so that neighbouring lasers shift alike (as on
+        real sweeps, where nearest-elevation rows misplace many points but lose few to
+        collisions): optical centres from -offset_m (highest beam) to +offset_m (lowest),
+        true elevations from -elevation_error_deg to +elevation_error_deg off nominal, plus
+        block_error_deg on the block of beams at rows H/2 .. H/2 + 5H/32 (rows 16-20 of 32),
+        whose ground points at 6-10 m then leave their nominal row."""
+        ramp = np.linspace(-1.0, 1.0, height) if height > 1 else np.zeros(1)
+        block = np.zeros(height)
+        lo = height // 2
+        block[lo: lo + max(1, round(5 * height / 32))] = block_error_deg
+        return LaserOptics(offset_m * ramp, np.deg2rad(elevation_error_deg * ramp + block),
+                           firing_spread, azimuth_jitter_steps)
+
+
+@dataclass(frozen=True)
 class Scan:
-    """points_sensor (P, 5) float32 x, y, z, intensity, ring (ring 0 = lowest beam);
-    owner (P,) what each point hit; actor_rays (A,) rays that reach actor a if nothing
-    were in front of it; actor_returns (A,) rays whose nearest hit is actor a."""
+    """points_sensor (P, 5) float32 x, y, z, intensity, ring (ring 0 = lowest beam), one
+    point per ray: P = H * F in firing order (firing f's beams at rows f*H .. f*H+H-1, the
+    highest beam first); returned (P,) the ray gave a return (else the point is the ray's
+    optical centre with intensity 0); owner (P,) what each point hit (NO_HIT, EGO for
+    no-returns); actor_rays (A,) rays that reach actor a if nothing were in front of it;
+    actor_returns (A,) rays whose nearest hit is actor a."""
 
     points_sensor: NDArray[np.float32]
+    returned: NDArray[np.bool_]
     owner: NDArray[np.int64]
     actor_rays: NDArray[np.int64]
     actor_returns: NDArray[np.int64]
@@ -61,16 +108,19 @@ class SelfOcclusion:
 
     @staticmethod
     def of_body(spec: SensorSpec, ego_SE3_sensor: SE3, centers_ego_m: NDArray[np.float64],
-                half_sizes_ego_m: NDArray[np.float64], bins: int = 8192) -> SelfOcclusion:
-        """Body parts are axis-aligned boxes of the ego frame: centers / half sizes (K, 3)."""
+                half_sizes_ego_m: NDArray[np.float64], bins: int = 8192,
+                optics: LaserOptics | None = None) -> SelfOcclusion:
+        """Body parts are axis-aligned boxes of the ego frame: centers / half sizes (K, 3);
+        each beam's ray starts at its optical centre (``optics``; None: the origin)."""
         az = (np.arange(bins) + 0.5) * (2.0 * np.pi / bins)
-        el = spec.elevations_rad
+        el = spec.elevations_rad + (0.0 if optics is None else optics.elevation_offset_rad)
         d = np.empty((len(el), bins, 3))
         d[..., 0] = np.cos(el)[:, None] * np.cos(az)[None, :]
         d[..., 1] = np.cos(el)[:, None] * np.sin(az)[None, :]
         d[..., 2] = np.sin(el)[:, None]
         d = d @ ego_SE3_sensor.rotation.T  # ego frame
-        o = ego_SE3_sensor.translation
+        z_off = np.zeros(len(el)) if optics is None else optics.optical_z_m
+        o = (ego_SE3_sensor.translation[None, :] + z_off[:, None] * ego_SE3_sensor.rotation[:, 2][None, :])[:, None, :]
         blocked = np.zeros((len(el), bins), dtype=bool)
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = 1.0 / d
@@ -115,13 +165,19 @@ def cast(
     range_noise_m: float,
     dropout_rate: float,
     block_m: float,
+    optics: LaserOptics | None = None,
 ) -> Scan:
-    """One sweep from the sensor pose global_SE3_sensor."""
-    n_beams, n_fire = spec.height, firings
+    """One sweep from the sensor pose global_SE3_sensor: every firing, no-returns included."""
+    optics = LaserOptics.ideal(spec.height) if optics is None else optics
+    n_beams = spec.height
+    n_fire = firings + (int(rng.integers(-optics.firing_spread, optics.firing_spread + 1))
+                        if optics.firing_spread else 0)
     step = 2.0 * np.pi / n_fire
     az0 = float(rng.uniform(-np.pi, np.pi))
     az = az0 + step * np.arange(n_fire)  # (F,)
-    el = spec.elevations_rad  # (H,) descending
+    if optics.azimuth_jitter_steps > 0:
+        az = az + rng.normal(0.0, optics.azimuth_jitter_steps * step, size=n_fire)
+    el = spec.elevations_rad + optics.elevation_offset_rad  # (H,) true elevations, descending
     dirs_s = np.empty((n_beams, n_fire, 3))
     dirs_s[..., 0] = np.cos(el)[:, None] * np.cos(az)[None, :]
     dirs_s[..., 1] = np.cos(el)[:, None] * np.sin(az)[None, :]
@@ -129,26 +185,29 @@ def cast(
     rot = global_SE3_sensor.rotation
     origin = global_SE3_sensor.translation
     dirs_g = dirs_s @ rot.T  # (H, F, 3)
+    z_off = np.asarray(optics.optical_z_m, np.float64)  # (H,)
+    beam_origin = origin[None, :] + z_off[:, None] * rot[:, 2][None, :]  # (H, 3) optical centres, global
 
     with np.errstate(divide="ignore"):
-        t_ground = np.where(dirs_g[..., 2] < -1e-9, -origin[2] / dirs_g[..., 2], np.inf)
+        t_ground = np.where(dirs_g[..., 2] < -1e-9, -beam_origin[:, 2:3] / dirs_g[..., 2], np.inf)
     best_t = t_ground
     owner = np.where(np.isfinite(t_ground), GROUND, NO_HIT).astype(np.int64)
-    gxy = origin[:2] + np.where(np.isfinite(t_ground), t_ground, 0.0)[..., None] * dirs_g[..., :2]
+    gxy = beam_origin[:, None, :2] + np.where(np.isfinite(t_ground), t_ground, 0.0)[..., None] * dirs_g[..., :2]
     refl = _ground_reflectivity(gxy, block_m)
     cos_inc = np.abs(dirs_g[..., 2])
     if self_occlusion is not None:
         owner[self_occlusion.mask(az)] = EGO
 
     n_rays = n_beams * n_fire
-    pairs = _ray_box_pairs(boxes, origin, rot, el, az0, step, n_fire, max_range_m)
+    pairs = _ray_box_pairs(boxes, origin, rot, el, az0, step, n_fire, max_range_m,
+                           float(np.max(np.abs(z_off), initial=0.0)), optics.azimuth_jitter_steps)
     box_of, row, col = pairs
     ray = row * n_fire + col
     open_ray = owner.ravel()[ray] != EGO  # rays the ego body blocks need no box test
     box_of, row, col, ray = box_of[open_ray], row[open_ray], col[open_ray], ray[open_ray]
     d = dirs_g[row, col]  # (Q, 3) for Q ray-box pairs
     cy, sy = np.cos(boxes.yaw_rad[box_of]), np.sin(boxes.yaw_rad[box_of])
-    oc = origin[None, :] - boxes.centers_m[box_of]
+    oc = beam_origin[row] - boxes.centers_m[box_of]
     o_loc = np.stack([cy * oc[:, 0] + sy * oc[:, 1], -sy * oc[:, 0] + cy * oc[:, 1], oc[:, 2]], axis=-1)
     d_loc = np.stack([cy * d[:, 0] + sy * d[:, 1], -sy * d[:, 0] + cy * d[:, 1], d[:, 2]], axis=-1)
     half = boxes.half_sizes_m[box_of]
@@ -190,20 +249,19 @@ def cast(
     t = np.where(valid, best_t, 0.0)
     p_drop = dropout_rate + 0.5 * (1.0 - refl) * (t / max_range_m) ** 4 + 0.5 * (cos_inc < 0.05)
     keep = valid & (rng.random(valid.shape) >= p_drop)
-    r = t + rng.normal(0.0, range_noise_m, size=t.shape)
+    r = np.where(keep, t + rng.normal(0.0, range_noise_m, size=t.shape), 0.0)
     inten = 255.0 * refl * (0.2 + 0.8 * cos_inc) * np.exp(-t / 120.0) + rng.normal(0.0, 1.5, size=t.shape)
-    inten = np.clip(np.round(inten), 0.0, 255.0)
-    ring = (n_beams - 1 - np.arange(n_beams))[:, None] * np.ones((1, n_fire))
-    # sensor output order: firing by firing, beams within a firing
-    keep_t = keep.T
-    pts = np.empty((int(keep.sum()), 5), dtype=np.float32)
-    xyz = (r[..., None] * dirs_s).transpose(1, 0, 2)[keep_t]
-    pts[:, 0:3] = xyz
-    pts[:, 3] = inten.T[keep_t]
-    pts[:, 4] = ring.T[keep_t]
-    own = owner.T[keep_t]
+    inten = np.where(keep, np.clip(np.round(inten), 0.0, 255.0), 0.0)
+    # sensor output order: firing by firing, beams within a firing (highest first)
+    xyz = r[..., None] * dirs_s  # (H, F, 3) from each beam's optical centre
+    xyz[..., 2] += z_off[:, None]
+    pts = np.empty((n_fire, n_beams, 5), dtype=np.float32)
+    pts[..., 0:3] = xyz.transpose(1, 0, 2)
+    pts[..., 3] = inten.T
+    pts[..., 4] = (n_beams - 1 - np.arange(n_beams))[None, :]
+    own = np.where(keep, owner, np.where(owner == EGO, EGO, NO_HIT)).T.ravel()
     won = np.bincount(owner[valid & (owner >= 0)], minlength=num_actors)[:num_actors]
-    return Scan(pts, own, actor_rays, won.astype(np.int64))
+    return Scan(pts.reshape(-1, 5), keep.T.ravel(), own, actor_rays, won.astype(np.int64))
 
 
 def _ray_box_pairs(
@@ -215,9 +273,12 @@ def _ray_box_pairs(
     step: float,
     n_fire: int,
     max_range_m: float,
+    max_optical_z_m: float = 0.0,
+    azimuth_jitter_steps: float = 0.0,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """Candidate (box, row, col) triples: for every box within range, the beams of its
-    elevation window times the firings of its azimuth window (both padded by a margin)."""
+    elevation window times the firings of its azimuth window (both padded by a margin that
+    covers the optical centres' offsets and the azimuth jitter)."""
     n_beams = len(el)
     cy, sy = np.cos(boxes.yaw_rad), np.sin(boxes.yaw_rad)
     h = boxes.half_sizes_m
@@ -236,14 +297,14 @@ def _ray_box_pairs(
     mean = cs.mean(axis=1)
     ac = np.arctan2(mean[:, 1], mean[:, 0])
     rel = (a - ac[:, None] + np.pi) % (2 * np.pi) - np.pi
-    margin_az = 2.0 * step
+    margin_az = (2.0 + 6.0 * azimuth_jitter_steps) * step
     k_lo = np.ceil((ac + rel.min(axis=1) - margin_az - az0) / step).astype(np.int64)
     k_hi = np.floor((ac + rel.max(axis=1) + margin_az - az0) / step).astype(np.int64)
     n_cols = np.minimum(k_hi - k_lo + 1, n_fire)
     d_max = np.max(np.hypot(cs[..., 0], cs[..., 1]), axis=1)
     z_top = boxes.centers_m[:, 2] + h[:, 2] - origin[2]
     z_bot = boxes.centers_m[:, 2] - h[:, 2] - origin[2]
-    margin_el = np.deg2rad(1.5)
+    margin_el = np.deg2rad(1.5) + np.arctan2(max_optical_z_m, np.maximum(d_min, 0.25))
     el_hi = np.arctan2(z_top, np.where(z_top > 0, d_min, d_max)) + margin_el
     el_lo = np.arctan2(z_bot, np.where(z_bot < 0, d_min, d_max)) - margin_el
     # elevations descend: rows r0 .. r1-1 have el_lo <= el <= el_hi

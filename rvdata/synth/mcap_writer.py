@@ -4,12 +4,12 @@ The same ``simulate_scene`` result that ``generate_nuscenes`` writes as nuScenes
 written here the way the usual converters do, so one scene exists in three formats:
 
 * Foxglove (as foxglove's nuscenes2mcap): ``foxglove.PointCloud`` on /lidar_top in frame
-  lidar_top, float32 x, y, z, intensity, ring at a 20-byte stride; ``foxglove.FrameTransform``
+  lidar_top, float32 x, y, z, intensity and uint16 ring at an 18-byte stride; ``foxglove.FrameTransform``
   on /tf: map -> base_link and base_link -> lidar_top at every sweep; ``foxglove.SceneUpdate``
   on /markers/annotations at every keyframe, one entity per box in frame map: a
   CubePrimitive (size x = length, y = width, z = height), a short entity id derived from the
   instance, the category and num_lidar_pts in ``metadata``.
-* ROS 2 (as rosbag2 records): ``sensor_msgs/msg/PointCloud2`` (same fields, FLOAT32),
+* ROS 2 (as rosbag2 records): ``sensor_msgs/msg/PointCloud2`` (same fields: FLOAT32, ring UINT16),
   ``tf2_msgs/msg/TFMessage`` on /tf (map -> base_link) and /tf_static (base_link ->
   lidar_top, once), ``visualization_msgs/msg/MarkerArray`` (CUBE markers: ns = category,
   text = entity id), ros2msg schema text, CDR messages.
@@ -41,6 +41,19 @@ log = logging.getLogger(__name__)
 
 McapFlavour = Literal["foxglove", "ros2"]
 FIELDS = ("x", "y", "z", "intensity", "ring")
+# float32 x, y, z, intensity at 0, 4, 8, 12 and the laser as uint16 ring at 16, as the
+# Velodyne ROS 2 driver writes it (ring 0 = the lowest laser)
+POINT_DTYPE = np.dtype({"names": list(FIELDS), "formats": ["<f4"] * 4 + ["<u2"], "offsets": [0, 4, 8, 12, 16],
+                        "itemsize": 18})
+POINT_STEP = POINT_DTYPE.itemsize
+
+
+def _point_bytes(points: np.ndarray) -> bytes:
+    """(N, 5) float32 sweep rows -> packed POINT_DTYPE records."""
+    rec = np.empty(len(points), POINT_DTYPE)
+    for i, name in enumerate(FIELDS):
+        rec[name] = points[:, i]
+    return rec.tobytes()
 ENTITY_ID_CHARS = 8  # nuscenes2mcap uses 4; 8 makes collisions within a scene negligible
 
 
@@ -101,7 +114,8 @@ class _Foxglove:
         self.tf = FrameTransformChannel("/tf", context=self.ctx)
         self.boxes = SceneUpdateChannel("/markers/annotations", context=self.ctx)
         m = self.m
-        self.fields = [m.PackedElementField(name=n, offset=4 * i, type=m.PackedElementFieldNumericType.Float32)
+        numeric = m.PackedElementFieldNumericType
+        self.fields = [m.PackedElementField(name=n, offset=4 * i, type=numeric.Uint16 if n == "ring" else numeric.Float32)
                        for i, n in enumerate(FIELDS)]
 
     def metadata(self, meta: dict[str, str]) -> None:
@@ -127,8 +141,7 @@ class _Foxglove:
         self.pc.log(m.PointCloud(
             timestamp=m.Timestamp(sec, nsec), frame_id="lidar_top",
             pose=m.Pose(position=m.Vector3(), orientation=m.Quaternion(w=1.0)),
-            point_stride=20, fields=self.fields,
-            data=np.ascontiguousarray(points, dtype="<f4").tobytes()), log_time=t_ns)
+            point_stride=POINT_STEP, fields=self.fields, data=_point_bytes(points)), log_time=t_ns)
 
     def annotations(self, t_us: int, ids: list[str], cats: tuple[str, ...], centers: np.ndarray,
                     rots_wxyz: np.ndarray, sizes: np.ndarray, npts: np.ndarray) -> None:
@@ -287,8 +300,8 @@ class _Ros2:
         self.tf_schema = self.writer.register_msgdef("tf2_msgs/msg/TFMessage", TFMESSAGE_MSGDEF)
         self.box_schema = self.writer.register_msgdef("visualization_msgs/msg/MarkerArray",
                                                       MARKERARRAY_MSGDEF)
-        self.fields = [{"name": n, "offset": 4 * i, "datatype": 7, "count": 1}
-                       for i, n in enumerate(FIELDS)]
+        self.fields = [{"name": n, "offset": 4 * i, "datatype": 4 if n == "ring" else 7, "count": 1}
+                       for i, n in enumerate(FIELDS)]  # PointField UINT16 = 4, FLOAT32 = 7
         self.static_written = False
 
     def metadata(self, meta: dict[str, str]) -> None:
@@ -306,11 +319,11 @@ class _Ros2:
              "transform": _ros_pose(global_SE3_ego)}]}, log_time=t_ns)
 
     def sweep(self, t_us: int, points: np.ndarray) -> None:
-        data = np.ascontiguousarray(points, dtype="<f4").tobytes()
         self.writer.write_message("/lidar_top", self.pc_schema, {
             "header": _header(t_us, "lidar_top"), "height": 1, "width": len(points),
-            "fields": self.fields, "is_bigendian": False, "point_step": 20,
-            "row_step": 20 * len(points), "data": data, "is_dense": False}, log_time=_ns(t_us)[0])
+            "fields": self.fields, "is_bigendian": False, "point_step": POINT_STEP,
+            "row_step": POINT_STEP * len(points), "data": _point_bytes(points), "is_dense": False},
+            log_time=_ns(t_us)[0])
 
     def annotations(self, t_us: int, ids: list[str], cats: tuple[str, ...], centers: np.ndarray,
                     rots_wxyz: np.ndarray, sizes: np.ndarray, npts: np.ndarray) -> None:

@@ -156,12 +156,28 @@ def _cast_boxes(world: World, boxes: NDArray[np.float64]) -> lidar.CastBoxes:
                            np.concatenate(refls), np.concatenate(owners))
 
 
-def ego_self_occlusion(spec: SensorSpec, ego_SE3_sensor: SE3) -> lidar.SelfOcclusion:
-    """The ego's lower body and cabin (ego frame, origin at the rear axle) as seen by the LiDAR."""
+def laser_optics(cfg: SynthConfig, spec: SensorSpec) -> lidar.LaserOptics:
+    """The simulated sensor's optical centres, firing count spread and azimuth jitter."""
+    return lidar.LaserOptics.spread(spec.height, cfg.optical_offset_m, cfg.elevation_error_deg,
+                                    firing_spread=cfg.firing_spread,
+                                    azimuth_jitter_steps=cfg.azimuth_jitter_steps)
+
+
+def ego_self_occlusion(spec: SensorSpec, ego_SE3_sensor: SE3,
+                       optics: lidar.LaserOptics | None = None) -> lidar.SelfOcclusion:
+    """The ego's body (ego frame, origin at the rear axle) as seen by the LiDAR: the lower body,
+    then a cabin that narrows towards a rounded roof (three stacked boxes), so that the
+    lowest beams see the ground in some directions as on nuScenes (18-55 % returns there)."""
     length, width, height = EGO_SIZE_LWH_M
-    centers = np.array([[EGO_CENTER_X_M, 0.0, 0.5], [0.75, 0.0, 0.5 * (1.0 + height)]])
-    halves = np.array([[0.5 * length, 0.5 * width, 0.5], [1.25, 0.5 * width - 0.1, 0.5 * (height - 1.0)]])
-    return lidar.SelfOcclusion.of_body(spec, ego_SE3_sensor, centers, halves)
+    parts = (  # (centre x, half length, half width, z from, z to)
+        (EGO_CENTER_X_M, 0.5 * length, 0.5 * width, 0.0, 1.0),
+        (0.75, 2.0, 0.75, 1.0, 1.2),
+        (0.75, 1.2, 0.68, 1.2, 1.45),
+        (0.75, 0.6, 0.15, 1.45, height),
+    )
+    centers = np.array([[x, 0.0, 0.5 * (z0 + z1)] for x, _, _, z0, z1 in parts])
+    halves = np.array([[hl, hw, 0.5 * (z1 - z0)] for _, hl, hw, z0, z1 in parts])
+    return lidar.SelfOcclusion.of_body(spec, ego_SE3_sensor, centers, halves, optics=optics)
 
 
 def _estimate_points(boxes: NDArray[np.float64], sensor_xyz: NDArray[np.float64], spec: SensorSpec,
@@ -224,7 +240,8 @@ def simulate_scene(
     a_yaw = _interp_rows(t_s, world.times_s, world.actor_yaw_rad)
     a_v = _interp_rows(t_s, world.times_s, world.actor_speed_mps)
     n_act = len(world.actors)
-    body = ego_self_occlusion(spec, ego_SE3_sensor) if cast_points else None
+    optics = laser_optics(cfg, spec)
+    body = ego_self_occlusion(spec, ego_SE3_sensor, optics) if cast_points else None
 
     sweeps: list[SimSweep] = []
     keyframe_data: list[tuple[int, NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]] = []
@@ -243,7 +260,7 @@ def simulate_scene(
             rng = np.random.default_rng([cfg.seed, scene_index, 3, i])
             scan = lidar.cast(spec, cfg.firings, g_sensor, _cast_boxes(world, boxes), n_act, rng,
                               self_occlusion=body, max_range_m=cfg.max_range_m, range_noise_m=cfg.range_noise_m,
-                              dropout_rate=cfg.dropout_rate, block_m=cfg.block_size_m)
+                              dropout_rate=cfg.dropout_rate, block_m=cfg.block_size_m, optics=optics)
             points = scan.points_sensor
         if key[i]:
             if points is not None:

@@ -162,7 +162,7 @@ def _block_structures(i: int, j: int, cfg: SynthConfig, seed: int, scene_index: 
             if style < 0.8:
                 length = min(_u(rng, (8.0, 30.0)), hi - cursor)
                 depth = _u(rng, (8.0, 20.0))
-                height = _u(rng, (4.0, 25.0))
+                height = _u(rng, (3.0, 6.0)) if rng.random() < 0.75 else _u(rng, (6.0, 25.0))
                 setback = _u(rng, (0.0, 3.0))
                 kind, refl = 0, _u(rng, (0.25, 0.7))
             else:

@@ -451,19 +451,19 @@ def test_unknown_point_layout_is_an_input_error(tmp_path: Path) -> None:
     path = tmp_path / "log.mcap"
     times = write_fox(path, n=4, stride=16, data_of=lambda i: points_of(i)[:, :4].tobytes(),
                       fields=_fox_fields([("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7)]))
-    plan = plan_mcap_file(str(path), FOX)  # the driver does not look at point layouts
-    with pytest.raises(InputError) as e:
-        read_mcap_sweep(plan, 2)
+    # the laser field is optional: a cloud without it has no laser (ring NaN)
+    for config in (FOX, McapSourceConfig(fields=PointFieldNames(ring=""))):
+        got = read_mcap_sweep(plan_mcap_file(str(path), config), 2)
+        np.testing.assert_array_equal(got[:, :4], points_of(2)[:, :4])
+        assert np.isnan(got[:, 4]).all()
+    with pytest.raises(InputError) as e:  # a configured x / y / z / intensity field is not
+        read_mcap_sweep(plan_mcap_file(str(path), McapSourceConfig(fields=PointFieldNames(intensity="i"))), 2)
     msg = str(e.value)
     assert str(path) in msg
     assert "/lidar_top" in msg
     assert str(times[2] * 1000) in msg
-    assert "no field 'ring'" in msg
+    assert "no field 'i'" in msg
     assert "stride 16" in msg
-    no_ring = plan_mcap_file(str(path), McapSourceConfig(fields=PointFieldNames(ring="")))
-    got = read_mcap_sweep(no_ring, 2)
-    np.testing.assert_array_equal(got[:, :4], points_of(2)[:, :4])
-    assert not got[:, 4].any()
     # a field whose numeric type is unknown, and data that is not whole points
     write_fox(path, n=2, fields=_fox_fields([("x", 0, 0), ("y", 4, 7), ("z", 8, 7),
                                               ("intensity", 12, 7), ("ring", 16, 7)]))

@@ -20,7 +20,7 @@ from rvdata.derive import STORED_KEYS, derive_sample, spherical_to_xyz, split_sa
 from rvdata.errors import InputError
 from rvdata.geometry.boxes import points_in_boxes, points_in_boxes_mask
 from rvdata.projection import project
-from rvdata.range_view import SampleBuilder, count_points_in_boxes
+from rvdata.range_view import SampleBuilder, count_points_in_boxes, laser_rows
 from rvdata.sensors import HDL32E
 from rvdata.warp_stats import sample_warp_loss
 from tests.factories import frame_from_points, make_boxes, make_frames
@@ -189,8 +189,8 @@ def test_cell_points_are_raw_points(source, synthetic_frames, synthetic_samples,
             s["features"][k, 0].ravel()[v], np.linalg.norm(raw[:, :3], axis=1).astype(np.float32)
         )
         np.testing.assert_array_equal(s["features"][k, 2].ravel()[v], raw[:, 3].astype(np.float32))
-        # every cell holds the nearest of the raw points that project there
-        img = project(frame.points_sensor[k], HDL32E)
+        # every cell holds the nearest of the raw points that project there (laser rows)
+        img = project(frame.points_sensor[k], HDL32E, rows=laser_rows(frame.points_sensor[k], HDL32E))
         np.testing.assert_array_equal(img.point_index.ravel(), pi)
 
 

@@ -16,11 +16,11 @@ from pyquaternion import Quaternion
 
 from rvdata.config import ClassMap
 from rvdata.errors import ConfigError, InputError
+from rvdata.projection import beam_rows, spherical
+from rvdata.sensors import HDL32E
 from rvdata.synth import SynthConfig, generate_nuscenes, simulate_scene
 from rvdata.synth.names import MINI_SCENES
 from rvdata.synth.world import EGO_SIZE_LWH_M, VEHICLE_TYPES
-
-HDL32_RAYS = 32 * 1086
 
 
 def _lidar_chain(nusc: NuScenes, scene: dict) -> list[dict]:
@@ -185,6 +185,28 @@ def test_multisweep_aggregates_registered_sweeps(tiny_nuscenes_devkit) -> None:
     assert times.max() > 0.15
 
 
+# Real nuScenes LIDAR_TOP sweeps (v1.0-mini scene-0061 first keyframe, 34,688 points, and
+# scene-0103 non-keyframe, 34,752 points), measured for issue 15:
+REAL_FIRINGS = (1084, 1086)  # points per ring (every firing written, 32 points per firing)
+REAL_NO_RETURN_FRACTION = (0.23, 0.40)  # points within 1 m of the origin
+REAL_TOP_ROWS_RETURNS = (0.14, 0.73)  # per-row fraction of rays with a return >= 1 m
+REAL_MIDDLE_ROWS_RETURNS = (0.85, 1.00)
+REAL_LOWEST_ROWS_RETURNS = (0.18, 0.55)  # the ego body blocks part of them
+REAL_MISPLACED = (0.126, 0.180)  # points >= 1 m whose nearest-elevation row is not their laser's
+REAL_MISPLACED_NEAR = (0.39, 0.46)  # ... of those closer than 5 m
+REAL_MISPLACED_MID = (0.08, 0.13)  # ... at 5-20 m (none beyond 20 m)
+REAL_NEAR_PARALLAX_DEG = 1.7  # near points off their laser's nominal elevation by up to +-1.7 deg
+
+
+def _within(value: float, bounds: tuple[float, float], slack: float) -> bool:
+    return bounds[0] - slack <= value <= bounds[1] + slack
+
+
+def _sweep_files(nusc) -> list[np.ndarray]:  # type: ignore[no-untyped-def]
+    return [np.fromfile(os.path.join(nusc.dataroot, sd["filename"]), dtype=np.float32).reshape(-1, 5)
+            for sd in nusc.sample_data[::3]]
+
+
 def test_points_look_like_an_hdl32e(tiny_nuscenes_devkit) -> None:
     nusc = tiny_nuscenes_devkit
     ego_half = 0.5 * np.array(EGO_SIZE_LWH_M)
@@ -192,25 +214,67 @@ def test_points_look_like_an_hdl32e(tiny_nuscenes_devkit) -> None:
         path = os.path.join(nusc.dataroot, sd["filename"])
         assert os.path.getsize(path) % 20 == 0
         raw = np.fromfile(path, dtype=np.float32).reshape(-1, 5)
-        assert 0.35 * HDL32_RAYS < len(raw) < HDL32_RAYS
+        n_fire = len(raw) // 32
+        assert len(raw) == 32 * n_fire  # every firing, no-returns included
+        assert REAL_FIRINGS[0] <= n_fire <= REAL_FIRINGS[1]
         ring = raw[:, 4]
         assert np.all(ring == np.round(ring))
-        assert ring.min() >= 0
-        assert ring.max() <= 31
-        per_ring = np.bincount(ring.astype(int), minlength=32)
-        assert (per_ring > 500).sum() >= 12
-        assert per_ring.max() <= 1086
+        # firing order: each firing's 32 points hold each ring once (ring 0 = the lowest laser)
+        np.testing.assert_array_equal(np.sort(ring.reshape(n_fire, 32), axis=1), np.tile(np.arange(32), (n_fire, 1)))
+        assert np.all(raw[:, 3] == np.round(raw[:, 3]))  # integer intensities 0..255
         assert raw[:, 3].min() >= 0
         assert raw[:, 3].max() <= 255
         assert raw[:, 3].std() > 5
         r = np.linalg.norm(raw[:, :3], axis=1)
-        assert r.min() >= 1.0
+        returned = r >= 1.0
+        assert np.all(raw[~returned, 3] == 0)  # no-returns carry no intensity
         assert r.max() <= 80.5
         cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        xyz_ego = raw[:, :3] @ Quaternion(cs["rotation"]).rotation_matrix.T + np.array(cs["translation"])
+        xyz_ego = raw[returned, :3] @ Quaternion(cs["rotation"]).rotation_matrix.T + np.array(cs["translation"])
         in_ego = np.all(np.abs(xyz_ego - [1.10, 0.0, ego_half[2]]) <= ego_half, axis=1)
         assert not in_ego.any()  # no returns from the ego vehicle
         assert np.median(xyz_ego[xyz_ego[:, 2] < 0.3, 2]) == pytest.approx(0.0, abs=0.05)  # ground at z = 0
+
+
+def test_sweeps_hold_the_real_per_row_return_profile(tiny_nuscenes_devkit) -> None:
+    sweeps = _sweep_files(tiny_nuscenes_devkit)
+    no_return, per_row = [], []
+    for raw in sweeps:
+        returned = np.linalg.norm(raw[:, :3], axis=1) >= 1.0
+        no_return.append(1.0 - returned.mean())
+        ring = raw[:, 4].astype(int)
+        per_row.append((np.bincount(ring[returned], minlength=32) / np.bincount(ring, minlength=32))[::-1])
+    assert _within(float(np.mean(no_return)), REAL_NO_RETURN_FRACTION, 0.0)
+    assert all(_within(f, REAL_NO_RETURN_FRACTION, 0.05) for f in no_return)
+    rows = np.mean(per_row, axis=0)  # row 0 = the highest laser
+    assert all(_within(f, REAL_TOP_ROWS_RETURNS, 0.0) for f in rows[:4])
+    assert all(_within(f, REAL_MIDDLE_ROWS_RETURNS, 0.0) for f in rows[10:21])
+    assert all(_within(f, REAL_LOWEST_ROWS_RETURNS, 0.0) for f in rows[-4:])
+
+
+def test_near_points_have_the_real_parallax(tiny_nuscenes_devkit) -> None:
+    """Nearest-elevation rows misplace near points as on real sweeps: the lasers' optical
+    centres are not the frame origin."""
+    el = HDL32E.elevations_rad
+    wrong = np.zeros(3)
+    total = np.zeros(3)
+    worst_deg = 0.0
+    for raw in _sweep_files(tiny_nuscenes_devkit):
+        r, _, phi = spherical(raw[:, :3].astype(np.float64))
+        keep = r >= 1.0
+        laser_row = 31 - raw[:, 4].astype(int)
+        misplaced = (beam_rows(phi, HDL32E) != laser_row) & keep
+        for b, (lo, hi) in enumerate([(1.0, 5.0), (5.0, 20.0), (20.0, np.inf)]):
+            in_bin = keep & (r >= lo) & (r < hi)
+            wrong[b] += misplaced[in_bin].sum()
+            total[b] += in_bin.sum()
+        near = keep & (r < 5.0)
+        worst_deg = max(worst_deg, float(np.rad2deg(np.abs(phi - el[laser_row])[near]).max()))
+    assert _within(wrong.sum() / total.sum(), REAL_MISPLACED, 0.04)
+    assert _within(wrong[0] / total[0], REAL_MISPLACED_NEAR, 0.04)
+    assert _within(wrong[1] / total[1], REAL_MISPLACED_MID, 0.03)
+    assert wrong[2] == 0
+    assert 0.6 * REAL_NEAR_PARALLAX_DEG <= worst_deg <= 1.2 * REAL_NEAR_PARALLAX_DEG
 
 
 def test_same_seed_same_bytes_other_seed_differs(tmp_path: Path) -> None:
@@ -276,7 +340,8 @@ def test_lidar64_profile() -> None:
     assert pts.dtype == np.float32
     assert pts.shape[1] == 5
     assert int(pts[:, 4].max()) == 63
-    assert len(pts) > 2 * 0.35 * HDL32_RAYS
+    assert 64 * 2047 <= len(pts) <= 64 * 2049  # every firing
+    assert len(pts) % 64 == 0
 
 
 def test_trainval_uses_official_split_names(tmp_path: Path) -> None:

@@ -8,8 +8,9 @@ import pytest
 from rvdata.geometry import SE3
 from rvdata.sensors import HDL32E
 from rvdata.synth import lidar, roads
+from rvdata.synth.config import SynthConfig
 from rvdata.synth.motion import ACCEL_MPS2, BRAKE_MPS2, DriverPlan, drive
-from rvdata.synth.scene import ego_self_occlusion, lidar_top_extrinsics
+from rvdata.synth.scene import ego_self_occlusion, laser_optics, lidar_top_extrinsics
 
 SENSOR_H_M = 1.84
 
@@ -28,9 +29,20 @@ def _cast(boxes: lidar.CastBoxes, num_actors: int = 0, occlusion: lidar.SelfOccl
                       block_m=100.0)
 
 
-def test_empty_world_gives_ground_rings_only() -> None:
+def test_every_firing_is_written_no_returns_at_the_origin() -> None:
     scan = _cast(_boxes([]))
     p = scan.points_sensor
+    assert p.shape == (32 * 1086, 5)  # the ideal sensor: exactly the nominal firings
+    np.testing.assert_array_equal(p[:, 4].reshape(1086, 32), np.tile(np.arange(32)[::-1], (1086, 1)))
+    miss = ~scan.returned
+    assert miss.sum() > 8 * 1086  # the upward beams see nothing
+    np.testing.assert_array_equal(p[miss, :4], 0.0)  # ideal optics: the optical centre is the origin
+    assert set(np.unique(scan.owner[miss])) == {lidar.NO_HIT}
+
+
+def test_empty_world_gives_ground_rings_only() -> None:
+    scan = _cast(_boxes([]))
+    p = scan.points_sensor[scan.returned]
     np.testing.assert_allclose(p[:, 2], -SENSOR_H_M, atol=1e-4)  # every return is ground
     el = HDL32E.elevations_rad
     expect_rings = np.flatnonzero((el < 0) & (SENSOR_H_M / np.sin(-np.minimum(el, -1e-9)) <= 80.0))
@@ -53,6 +65,7 @@ def test_a_wall_returns_its_face_and_hides_what_is_behind() -> None:
                          (20.5, 0.0, 1.0, 0.5, 1.0, 1.0, 0.0, 0)]), num_actors=1)
     p = scan.points_sensor
     on_wall = scan.owner == lidar.STRUCTURE
+    assert np.all(scan.returned[on_wall])
     assert on_wall.sum() > 100
     np.testing.assert_allclose(p[on_wall, 0], 10.0, atol=1e-6)
     assert np.all(np.abs(p[on_wall, 1]) <= 3.0 + 1e-6)
@@ -82,14 +95,17 @@ def test_rotated_box_points_lie_on_its_surface(yaw: float) -> None:
 
 
 def test_self_occlusion_blocks_the_low_beams_and_never_leaves_ego_points() -> None:
-    occ = ego_self_occlusion(HDL32E, lidar_top_extrinsics())
-    assert occ.blocked[-1].all()  # -30.67 deg hits the roof everywhere
-    assert not occ.blocked[:8].any()  # upward beams clear the body
+    occ = ego_self_occlusion(HDL32E, lidar_top_extrinsics(), laser_optics(SynthConfig(), HDL32E))
+    open_fraction = 1.0 - occ.blocked.mean(axis=1)
+    assert np.all((open_fraction[-4:] > 0.2) & (open_fraction[-4:] < 0.5))  # the roof hides most
+    assert np.all((open_fraction[-9:-4] > 0.4) & (open_fraction[-9:-4] < 0.65))  # ... then the cabin
+    assert not occ.blocked[:21].any()  # upward and middle beams clear the body
     pose = SE3(np.eye(3), np.zeros(3)).compose(lidar_top_extrinsics())
     scan = lidar.cast(HDL32E, 1086, pose, _boxes([]), 0, np.random.default_rng(0), self_occlusion=occ,
                       max_range_m=80.0, range_noise_m=0.02, dropout_rate=0.02, block_m=100.0)
-    xyz_ego = lidar_top_extrinsics().transform_points(scan.points_sensor[:, :3])
+    xyz_ego = lidar_top_extrinsics().transform_points(scan.points_sensor[scan.returned, :3])
     assert np.all(np.hypot(xyz_ego[:, 0] - 1.1, xyz_ego[:, 1]) > 2.5)
+    assert set(np.unique(scan.owner[~scan.returned])) == {lidar.NO_HIT, lidar.EGO}
 
 
 def test_cast_is_deterministic_for_a_seed() -> None:
