@@ -2,9 +2,10 @@
 
 Both engines take the same picklable tasks and the same top-level task function, keep at
 most ``2 * workers`` tasks in flight (so a trainval-sized plan list is not serialised at
-once), and yield results as they complete. A worker that dies (killed, out of memory, a
-lost Ray node) gives a failed result for its task instead of an exception, so the build
-still commits and reports everything else.
+once), and yield results as they complete. A task whose worker dies (killed, out of
+memory, a lost Ray node) runs again (pool: once, alone; Ray: RAY_TASK_RETRIES times); if it
+dies again it gets a failed result instead of an exception, so the build still commits
+and reports everything else.
 
 The local pool uses the ``spawn`` start method, never ``fork``: the driver may hold the
 nuScenes devkit (gigabytes for trainval) in memory, and a forked worker would inherit it.
@@ -36,6 +37,11 @@ TaskFn = Callable[[PartTask], PartResult]
 OnProgress = Callable[[str, int], None]  # (part_id, frames done so far)
 EngineName = Literal["local", "ray"]
 POLL_S = 0.25  # how often the driver looks at progress while waiting for results
+# A Ray task whose worker process dies (killed, OOM, a lost node) runs again on another
+# worker, this many times (as the pool reruns a crashed task once). convert_part never
+# raises, so a bad scene is never retried; each retry writes a fresh attempt folder, and
+# the dead attempt's folder is left for `rvdata gc`.
+RAY_TASK_RETRIES = 2
 
 
 class Engine(Protocol):
@@ -191,7 +197,7 @@ class RayEngine:
     def run(self, fn: TaskFn, tasks: Iterable[PartTask],
             on_progress: OnProgress | None = None) -> Iterator[PartResult]:
         ray = self._ray
-        remote = ray.remote(num_cpus=1, max_retries=0)(_run_in_ray_worker)
+        remote = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(_run_in_ray_worker)
         buffer = None
         if on_progress is not None:  # a tiny actor (no CPU reserved) collects progress
             buffer = ray.remote(num_cpus=0)(ProgressBuffer).remote()
