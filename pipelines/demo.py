@@ -28,21 +28,21 @@ def _step(title: str) -> float:
 
 
 class _Bar:
-    """A tqdm bar fed by the (done, total, ...) progress callbacks of train and evaluate."""
+    """Progress fed by the (done, total, ...) callbacks of train and evaluate: a bar on a
+    terminal, a plain line every 10 s in a log (pipelines.progress)."""
 
     def __init__(self, desc: str) -> None:
         self.desc = desc
         self.bar: Any = None
 
     def __call__(self, done: int, total: int, metrics: dict[str, float] | None = None) -> None:
-        from tqdm import tqdm
+        from pipelines.progress import Progress
 
         if self.bar is None:
-            self.bar = tqdm(total=total, desc=self.desc, unit="step" if metrics is not None else "sample")
-        self.bar.n = done
+            self.bar = Progress(total, desc=self.desc, unit="step" if metrics is not None else "sample")
         if metrics:
-            self.bar.set_postfix(loss=f"{metrics.get('loss', float('nan')):.3f}", refresh=False)
-        self.bar.refresh()
+            self.bar.postfix(f"loss={metrics.get('loss', float('nan')):.3f}")
+        self.bar.set(done)
         if done >= total:
             self.bar.close()
 
