@@ -51,7 +51,7 @@ from pipelines.store import (
 )
 from pipelines.tasks import PartResult, PartTask, ReadSweep, convert_part, part_id_for, storage_env
 from rvdata.config import BuildConfig
-from rvdata.errors import ConfigError, InputError
+from rvdata.errors import ConfigError, CorruptionError, InputError
 from rvdata.plan import ScenePlan
 
 logger = logging.getLogger(__name__)
@@ -204,8 +204,15 @@ def _build_leased(
             f"({', '.join(extra[:5])}{'...' if len(extra) > 5 else ''}); pass --append to add "
             "scenes to it, or --force to rebuild it"
         )
+    lost = sorted(set(state.damaged) - set(plans_by_part))  # damaged and not reconverted now
+    if lost:
+        raise CorruptionError(
+            f"{url}: committed part {lost[0]} is damaged ({state.damaged[lost[0]][1]})"
+            f"{f' (and {len(lost) - 1} more)' if len(lost) > 1 else ''} and this build cannot "
+            "reconvert it (its scene is not planned); add its scene, or --force to rebuild"
+        )
 
-    from rvdata.cache import list_committed_parts, write_cache_metadata, write_manifest
+    from rvdata.cache import read_commit_markers, write_cache_metadata, write_manifest
 
     sensor = config.sensor_spec.to_dict()
     if not state.has_metadata:
@@ -250,9 +257,12 @@ def _build_leased(
             engine.close()
     lease.check()
 
-    committed = list_committed_parts(url, storage_options=storage)
+    committed, _ = read_commit_markers(url, storage_options=storage)
+    # a damaged part whose reconversion failed still has its old marker: not listed
+    stale = {p for p, (info, _) in state.damaged.items()
+             if info is not None and p in committed and committed[p].attempt == info.attempt}
     kept = {p: committed[p] for p in sorted(committed)
-            if p in requested or (options.append and p in extra)}
+            if (p in requested or (options.append and p in extra)) and p not in stale}
     with storage_errors("manifest.parquet", url):
         write_manifest(url, [kept[p] for p in sorted(kept)], storage_options=storage)
     part_hashes = {p: info.content_hash for p, info in kept.items()}

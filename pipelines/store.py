@@ -60,6 +60,9 @@ class CacheState:
     stored_config: dict[str, Any] | None
     committed: dict[str, Any] = field(default_factory=dict)  # part_id -> PartInfo
     source: str | None = None  # the "source" of rvcache.json
+    # part_id -> (PartInfo or None for an unreadable marker, problem): committed parts whose
+    # marker or data is damaged; not in ``committed``: the build reconverts or refuses them
+    damaged: dict[str, tuple[Any, str]] = field(default_factory=dict)
 
 
 def _fs(url: str, storage: Mapping[str, Any]) -> tuple[Any, str]:
@@ -86,18 +89,34 @@ def inspect_cache_dir(url: str, storage: Mapping[str, Any]) -> CacheState:
         )
     if not names:
         return empty
-    from rvdata.cache import list_committed_parts
-
-    committed = dict(list_committed_parts(url, storage_options=dict(storage)))
+    committed, damaged = _committed_parts(url, storage, fs, path)
     meta_path = f"{path}/{METADATA_NAME}"
     if not fs.exists(meta_path):
-        return CacheState(has_metadata=False, stored_config=None, committed=committed)
+        return CacheState(has_metadata=False, stored_config=None, committed=committed, damaged=damaged)
     try:
         spec = json.loads(fs.cat_file(meta_path))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{url}/{METADATA_NAME}: not valid JSON ({e})") from None
     return CacheState(has_metadata=True, stored_config=spec.get("config"), committed=committed,
-                      source=spec.get("source"))
+                      source=spec.get("source"), damaged=damaged)
+
+
+def _committed_parts(url: str, storage: Mapping[str, Any], fs: Any, root: str
+                     ) -> tuple[dict[str, Any], dict[str, tuple[Any, str]]]:
+    """(intact committed parts, damaged ones): a marker that is unreadable, or whose group
+    lacks a file or bytes it promises (rvdata.cache.part_data_problem), is not committed."""
+    from rvdata.cache import part_data_problem, read_commit_markers
+
+    committed, bad = read_commit_markers(url, storage_options=dict(storage))
+    damaged: dict[str, tuple[Any, str]] = {p: (None, msg) for p, msg in bad.items()}
+    for part_id, info in list(committed.items()):
+        problem = part_data_problem(fs, root, info)
+        if problem is not None:
+            damaged[part_id] = (info, problem)
+            del committed[part_id]
+    for part_id, (_, problem) in sorted(damaged.items()):
+        logger.warning("part %s is committed but damaged (%s): it is not skipped", part_id, problem)
+    return committed, damaged
 
 
 def config_differences(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "") -> list[str]:
