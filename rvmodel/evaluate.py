@@ -173,13 +173,19 @@ def zero_motion_table(metrics: dict[str, Any], *, class_id: int = 1, keys: Seque
 
 def improvement_table(runs: dict[str, dict[str, Any]], baseline: str, *, key: str = "3",
                       class_id: int = 1) -> str:
-    """Per speed bin: L2 at ``key`` s (cm) of every run and its improvement (%) over ``baseline``."""
+    """Per speed bin: L2 at ``key`` s (cm) of every run / the zero-motion L2 of its own true
+    positives (cm), and the improvement (%) of the L2 over ``baseline``."""
     from rvmodel.metrics import relative_improvement
+
+    def zero(run: str, k: int) -> str:
+        z = runs[run]["classes"][str(class_id)][by][k].get("l2_zero_motion_m", {}).get(key)
+        return "" if z is None else f" / {100 * z:.0f}"
 
     lines = []
     for by, title in (("actor_speed_bins", "actor speed"), ("ego_speed_bins", "ego speed")):
         others = [n for n in runs if n != baseline]
-        lines.append(f"\nL2 at {key} s (cm) by {title} (m/s); improvement over {baseline} in brackets\n")
+        lines.append(f"\nL2 at {key} s (cm) / zero-motion L2 of the same true positives (cm) by {title} (m/s); "
+                     f"improvement of the L2 over {baseline} in brackets\n")
         lines.append("| bin | TP | " + " | ".join([baseline, *others]) + " |")
         lines.append("|---|---|" + "---|" * (1 + len(others)))
         base_bins = runs[baseline]["classes"][str(class_id)][by]
@@ -188,10 +194,10 @@ def improvement_table(runs: dict[str, dict[str, Any]], baseline: str, *, key: st
         for k, b in enumerate(base_bins):
             label = f"{b['lo']:g}+" if b["hi"] is None else f"{b['lo']:g}-{b['hi']:g}"
             bv = b["l2_m"].get(key)
-            cells = ["-" if bv is None else f"{100 * bv:.0f}"]
+            cells = ["-" if bv is None else f"{100 * bv:.0f}{zero(baseline, k)}"]
             for n in others:
                 r = per_run[n][k]
-                v = "-" if r["run"] is None else f"{100 * r['run']:.0f}"
+                v = "-" if r["run"] is None else f"{100 * r['run']:.0f}{zero(n, k)}"
                 pct = "" if r["improvement_pct"] is None else f" ({r['improvement_pct']:+.1f}%)"
                 cells.append(v + pct)
             lines.append(f"| {label} | {b['l2_count'].get(key, 0)} | " + " | ".join(cells) + " |")

@@ -141,7 +141,8 @@ def test_whole_ablation_on_tiny_settings_and_resume(tmp_path: Path) -> None:
     assert any(not torch.equal(w[0][k], w[1][k]) for k in w[0])
     assert doc["warp_loss"]["samples"] == 2  # 6 held-out samples, every 3rd
     md = (results / "results.md").read_text()
-    for text in ("Incremental Fusion", "± ", "k->current", "fig4_speed_bins.png", "zero-motion 3s (cm)"):
+    for text in ("Incremental Fusion", "± ", "k->current", "fig4_speed_bins.png", "zero-motion 3s (cm)",
+                 "zero-motion 3s Early Fusion (cm)"):
         assert text in md
     for png in ("fig4_speed_bins.png", "seed0/speed_bins_l2_3s.png", "seed1/speed_bins_l2_3s.png"):
         assert (results / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -74,8 +74,14 @@ def test_compare_runs_writes_table_and_speed_bin_plot(tmp_path) -> None:
     md = (tmp_path / "cmp" / "comparison.md").read_text()
     assert "| late |" in md
     assert "| incremental | 100.0 | 0 | 40 | 40 |" in md
-    # Per-bin table: ego bin [5, 10) holds sample 1 (6 m/s): 80 cm -> 40 cm is +50 %.
-    assert "| 5-10 | 5 | 80 | 60 (+25.0%) | 40 (+50.0%) |" in md
+    # Per-bin table: ego bin [5, 10) holds sample 1 (6 m/s): 80 cm -> 40 cm is +50 %, each L2
+    # beside the zero-motion L2 of the same objects (the detections' t = 0 boxes are exact,
+    # so it is the ground truth's own displacement, the same for every run).
+    zm = _metrics(0.8)["classes"]["1"]["ego_speed_bins"][2]
+    moved = 100 * zm["gt_motion_m"]["3"]
+    assert zm["l2_zero_motion_m"]["3"] == pytest.approx(zm["gt_motion_m"]["3"])
+    assert moved > 100.0
+    assert f"| 5-10 | 5 | 80 / {moved:.0f} | 60 / {moved:.0f} (+25.0%) | 40 / {moved:.0f} (+50.0%) |" in md
     assert (tmp_path / "cmp" / "speed_bins_l2_3s.png").stat().st_size > 10_000
     with pytest.raises(ConfigError, match="baseline"):
         compare_runs(list(dirs.values()), tmp_path / "cmp2", baseline="nope")

@@ -97,10 +97,14 @@ def summarise(exp: Experiment, metrics: dict[str, dict[str, Any]]) -> dict[str, 
         first = metrics[f"{exp.baseline}-s{exp.seeds[0]}"]["classes"]["1"][by]
         rows = []
         for k, b in enumerate(first):
-            row: dict[str, Any] = {"lo": b["lo"], "hi": b["hi"], "l2_3s_m": {}, "improvement_pct": {}, "tp": {}}
+            row: dict[str, Any] = {"lo": b["lo"], "hi": b["hi"], "l2_3s_m": {}, "zero_motion_3s_m": {},
+                                   "improvement_pct": {}, "tp": {}}
             for f in exp.fusions:
                 row["l2_3s_m"][f] = _stat([metrics[f"{f}-s{s}"]["classes"]["1"][by][k]["l2_m"].get("3")
                                            for s in exp.seeds])
+                row["zero_motion_3s_m"][f] = _stat([
+                    metrics[f"{f}-s{s}"]["classes"]["1"][by][k].get("l2_zero_motion_m", {}).get("3")
+                    for s in exp.seeds])
                 row["tp"][f] = [metrics[f"{f}-s{s}"]["classes"]["1"][by][k]["l2_count"].get("3", 0)
                                 for s in exp.seeds]
                 if f != exp.baseline:
@@ -129,6 +133,7 @@ def table_ii(exp: Experiment, summary: dict[str, Any]) -> str:
 def bins_table(exp: Experiment, summary: dict[str, Any], by: str, warp: dict[str, Any] | None) -> str:
     others = [f for f in exp.fusions if f != exp.baseline]
     head = ["bin (m/s)", f"TP {exp.baseline} (per seed)", *[f"L2 3s {LABELS[f]} (cm)" for f in exp.fusions],
+            *[f"zero-motion 3s {LABELS[f]} (cm)" for f in exp.fusions],
             *[f"{LABELS[f]} vs {LABELS[exp.baseline]} (%)" for f in others]]
     if warp is not None:
         head += ["samples (warp)", "lost k->k+1", "lost k->current"]
@@ -136,6 +141,7 @@ def bins_table(exp: Experiment, summary: dict[str, Any], by: str, warp: dict[str
     for k, row in enumerate(summary["bins"][by]):
         cells = [_bin_label(row["lo"], row["hi"]), "/".join(str(t) for t in row["tp"][exp.baseline])]
         cells += [_fmt(row["l2_3s_m"][f], 100, 1) for f in exp.fusions]
+        cells += [_fmt(row["zero_motion_3s_m"][f], 100, 1) for f in exp.fusions]
         cells += [_fmt(row["improvement_pct"][f], 1, 1, sign=True) for f in others]
         if warp is not None:
             w = warp["bins"][k]
