@@ -38,6 +38,7 @@ from typing import Any
 
 from pipelines.engines import EngineName, make_engine
 from pipelines.lease import Lease, command_line
+from pipelines.plan_checks import check_plans
 from pipelines.progress import Progress
 from pipelines.report import BuildReport, SceneOutcome, cache_content_hash, write_report
 from pipelines.store import (
@@ -186,7 +187,7 @@ def _build_leased(
 
     t_plan = time.perf_counter()
     failures: list[InputError] = []
-    plans = planner(failures)
+    plans = check_plans(planner(failures), failures)  # timestamps, poses, ego motion
     planning_s = time.perf_counter() - t_plan
     logger.debug("planned %d scenes in %.1f s (%d could not be planned)",
                 len(plans), planning_s, len(failures))
