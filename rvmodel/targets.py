@@ -218,6 +218,6 @@ def cell_predictions(outputs: dict[str, Tensor], features_current: Tensor,
         result.append(CellPredictions(
             cell=cell, xy=cxy, class_prob=p, fg_prob=1 - p[:, 0],
             boxes=decode_cell_boxes(enc, cxy, caz),
-            log_sigma=ls.reshape(len(cell), -1, 2),  # (N, T+1, 2)
+            log_sigma=ls.reshape(len(cell), ls.shape[1] // 2, 2),  # (N, T+1, 2); N may be 0
         ))
     return result
