@@ -177,3 +177,28 @@ def test_ddp_rank_0_evaluates(cache_url: str, tmp_path: Path) -> None:
     m = evaluate(cache_url, tmp_path / "two", tmp_path / "eval", splits=("val",), num_pictures=0).metrics
     assert held[3]["heldout_samples"] == str(m["num_samples"]) == "3"
     assert float(held[3]["heldout_ap_0.5"]) == pytest.approx(m["mean"]["ap"]["0.5"], abs=1e-6)
+
+
+def test_held_out_samples_are_read_once_within_the_memory_budget(cache_url: str) -> None:
+    from rvdata import open_cache
+    from rvmodel.learning_curve import _Memo
+
+    class Counting:
+        def __init__(self) -> None:
+            self.cache, self.reads = open_cache(cache_url), 0
+            self.manifest, self.spec = self.cache.manifest, self.cache.spec
+
+        def __len__(self) -> int:
+            return len(self.cache)
+
+        def __getitem__(self, i: int) -> dict:
+            self.reads += 1
+            return self.cache[i]
+
+    kept, none = Counting(), Counting()
+    memo, tight = _Memo(kept, 1 << 30), _Memo(none, 1)
+    for _ in range(3):
+        for i in (1, 3, 5):
+            assert memo[i]["boxes"].shape == tight[i]["boxes"].shape
+    assert kept.reads == 3  # the first round only
+    assert none.reads == 9  # over budget: read every time, nothing kept
