@@ -1,0 +1,137 @@
+"""content_hash is reproducible from schemas/SPEC.md alone: the SPEC's pseudo-code, run on
+the committed tiny cache tests/data/hash_vector/cache, gives the test vector the SPEC states
+and the hash in each part's commit marker; the writer gives the same hash for the same content.
+
+The committed cache (2 parts, K = 3, 4 x 16 images; part ``scene-a`` stores the default
+optional arrays with ``features`` whole, ``scene-b`` none) was made by ``write_vector_cache``:
+``python -m tests.rvdata.test_content_hash OUT`` writes a new one (new attempt ids, the same
+hashes). The test never opens it with rvdata's reader, so a format version bump that keeps
+the stored content does not break it.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import textwrap
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+VECTOR = REPO / "tests" / "data" / "hash_vector" / "cache"
+SPEC = REPO / "schemas" / "SPEC.md"
+
+
+def spec_hash_code() -> str:
+    text = SPEC.read_text()
+    section = text[text.index("**content_hash, exactly**"):]
+    return textwrap.dedent(re.search(r"```python\n(.*?)```", section, re.S).group(1))
+
+
+def spec_vector() -> dict[str, str]:
+    """The test vector as SPEC.md states it: part id -> content_hash."""
+    text = SPEC.read_text()
+    section = text[text.index("**Test vector**"):]
+    line = section[: section.index("\n\n")]
+    return dict(re.findall(r"`([A-Za-z0-9_.-]+)`: `([0-9a-f]{32})`", line))
+
+
+def write_vector_cache(url: str) -> list[Any]:
+    from rvdata.cache import PartWriter, write_cache_metadata, write_manifest
+    from tests.rvdata.cache_factories import TINY_SENSOR, make_row, make_sample
+
+    write_cache_metadata(url, config={"num_sweeps": 3, "class_map": {"vehicle": ["vehicle.car"]}},
+                         sensor=TINY_SENSOR, source="nuscenes", build_id="hash-vector")
+    parts = {
+        "scene-a": ([(make_sample(i, num_objects=i % 3), make_row(i, "scene-a")) for i in range(3)], None),
+        "scene-b": ([(make_sample(7, num_objects=1), make_row(0, "scene-b", variant=1))], ()),
+    }
+    infos = []
+    for part_id, (items, store) in parts.items():
+        with PartWriter(url, part_id, sensor=TINY_SENSOR, samples_per_shard=2, store=store) as w:
+            for sample, row in items:
+                w.append(sample, row)
+            infos.append(w.commit())
+    write_manifest(url, infos)
+    return infos
+
+
+def _markers() -> dict[str, dict[str, Any]]:
+    return {p.name.split(".")[0]: json.loads(p.read_text()) for p in (VECTOR / "parts").glob("*.commit.json")}
+
+
+def test_committed_vector_cache_is_small_and_complete():
+    files = [p for p in VECTOR.rglob("*") if p.is_file()]
+    assert sum(p.stat().st_size for p in files) < 1_000_000
+    assert sorted(_markers()) == ["scene-a", "scene-b"]
+    assert pq.read_table(VECTOR / "manifest.parquet").num_rows == 4
+
+
+def test_spec_pseudo_code_reproduces_the_vector_and_the_markers():
+    scope: dict[str, Any] = {}
+    exec(compile(spec_hash_code(), "SPEC.md content_hash", "exec"), scope)
+    vector = spec_vector()
+    assert sorted(vector) == ["scene-a", "scene-b"], vector
+    for part, marker in _markers().items():
+        got = scope["content_hash"](str(VECTOR), marker["group"])
+        assert got == vector[part] == marker["content_hash"], part
+
+
+def test_writer_gives_the_same_hash_for_the_same_content(tmp_path):
+    """The committed content read back with plain zarr, written again by PartWriter."""
+    import zarr
+
+    from rvdata.cache import PartWriter, write_cache_metadata
+    from rvdata.cache.codecs import FEATURE_CHANNEL_ARRAYS, STORED_ARRAYS
+    from rvdata.derive import derive_sample
+
+    spec = json.loads((VECTOR / "rvcache.json").read_text())
+    url = str(tmp_path / "again")
+    write_cache_metadata(url, config=spec["config"], sensor=spec["sensor"], source="nuscenes", build_id="x")
+    manifest = pq.read_table(VECTOR / "manifest.parquet").to_pylist()
+    vector = spec_vector()
+    for part, marker in _markers().items():
+        group = zarr.open_group(str(VECTOR / marker["group"]), mode="r")
+        store = tuple(group.attrs["rvcache"]["stored_derived"])
+        with PartWriter(url, part, spec=spec, samples_per_shard=3, store=store) as w:
+            for row in sorted((r for r in manifest if r["part"] == part), key=lambda r: r["row"]):
+                stored = {name: group[name][row["row"]] for name in group.attrs["rvcache"]["arrays"]}
+                features = stored.pop("features", None)
+                if features is not None:
+                    stored.update({n: features[:, c] for c, n in enumerate(FEATURE_CHANNEL_ARRAYS)})
+                M = int(stored.pop("num_objects"))
+                for a in STORED_ARRAYS:
+                    if a.per_object:
+                        stored[a.name] = stored[a.name][:M]
+                sample = {k: np.array(v, copy=True) for k, v in derive_sample(stored).items()}
+                w.append(sample, {k: v for k, v in row.items()
+                                  if k not in ("num_objects", "part", "row", "part_path")})
+            assert w.commit().content_hash == vector[part] == marker["content_hash"], part
+
+
+@pytest.mark.parametrize("part", ["scene-a", "scene-b"])
+def test_vector_changes_with_content(part, tmp_path):
+    """A hash that ignored content would pass the tests above: one changed value changes it."""
+    import shutil
+
+    scope: dict[str, Any] = {}
+    exec(compile(spec_hash_code(), "SPEC.md content_hash", "exec"), scope)
+    root = tmp_path / "cache"
+    shutil.copytree(VECTOR, root)
+    rows = pq.read_table(root / "manifest.parquet")
+    df = rows.to_pylist()
+    for r in df:
+        if r["part"] == part and r["row"] == 0:
+            r["ego_speed_mps"] += 1e-9
+    pq.write_table(rows.from_pylist(df, schema=rows.schema), root / "manifest.parquet")
+    assert scope["content_hash"](str(root), _markers()[part]["group"]) != spec_vector()[part]
+
+
+if __name__ == "__main__":
+    for info in write_vector_cache(sys.argv[1]):
+        print(f"`{info.part_id}`: `{info.content_hash}`")
