@@ -44,6 +44,7 @@ from rvdata.derive import derive_sample, spherical_to_xyz
 from rvdata.errors import InputError
 from rvdata.frames import Frame
 from rvdata.geometry.boxes import boxes_bev_polygons
+from rvdata.native_loss import NativeLoss
 from rvdata.projection import CellWinners, project_coords, project_winners
 from rvdata.sensors import SensorSpec
 
@@ -65,37 +66,16 @@ class SweepImage:
     loss: NativeLoss  # where the sweep's points went
 
 
-@dataclass(frozen=True)
-class NativeLoss:
-    """Points of one sweep and where the native projection put them (kept + dropped = points)."""
-
-    points: int
-    kept: int  # winners of a cell
-    laser_rows: int  # kept points whose row came from their laser
-    dropped_nonfinite: int
-    dropped_too_close: int  # r < min_range_m (no-returns of sensors that write every firing)
-    dropped_out_of_fov: int  # beyond the vertical field (nearest-elevation rows only)
-    dropped_collision: int  # lost their cell to a nearer point (and found no free neighbour)
-    moved_to_neighbour: int  # kept in a neighbour column (native_collisions = "neighbour")
-
-    @property
-    def kept_fraction_of_returns(self) -> float:
-        """kept / points at or beyond min_range_m (1.0 for a sweep without such points)."""
-        returns = self.points - self.dropped_nonfinite - self.dropped_too_close
-        return self.kept / returns if returns else 1.0
-
-
 def laser_rows(points_sensor: NDArray[np.float32], spec: SensorSpec) -> NDArray[np.int64]:
     """(N,) native row H-1-ring of each point from its ring (column 4), -1 where the ring is
     NaN (not recorded). Raises ValueError for a finite ring that is not a whole number in
     [0, H)."""
     ring = np.asarray(points_sensor[:, 4], np.float64)
     h = spec.height
-    recorded = np.isfinite(ring)
-    if recorded.all():
-        bad = (ring < 0) | (ring > h - 1) | (ring != np.floor(ring))
-    else:
-        bad = recorded & ((ring < 0) | (ring > h - 1) | (ring != np.floor(ring)))
+    recorded = ~np.isnan(ring)
+    with np.errstate(invalid="ignore"):
+        bad = (ring < 0) | (ring > h - 1) | (ring != np.floor(ring))  # True for inf
+    bad &= recorded
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(f"point {i} has ring {ring[i]!r}: expected a whole number in 0..{h - 1} "
@@ -329,9 +309,10 @@ class SampleBuilder:
     work; any order gives the same samples. One builder per worker thread (not thread-safe).
     """
 
-    def __init__(self, config: BuildConfig, *, share_work: bool = True) -> None:
+    def __init__(self, config: BuildConfig, *, share_work: bool = True, spec: SensorSpec | None = None) -> None:
+        """``spec`` overrides the config's sensor profile (benchmarks and tests of other rules)."""
         self.config = config
-        self.spec = config.sensor_spec
+        self.spec = config.sensor_spec if spec is None else spec
         self.num_sweeps = config.num_sweeps
         self.share_work = share_work
         self.stats = BuilderStats()

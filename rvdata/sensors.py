@@ -88,11 +88,16 @@ class SensorSpec:
             raise ConfigError(f"sensor spec: missing key {e.args[0]!r}") from None
 
 
-# nuScenes HDL-32E: 32 beams from +10.67 deg down to -30.67 deg in steps of 4/3 deg.
+# nuScenes HDL-32E: 32 beams from +10.67 deg down to -30.67 deg in steps of 4/3 deg, laser
+# rows, and 1088 azimuth columns (just above the ~1,085 firings per turn, divisible by 4 for
+# the model's 3 scales) whose cell losers move to a free neighbour column: on sweeps with the
+# real statistics this keeps >= 98 % of the points >= 1 m (bench/bench_native.py, SPEC.md).
 HDL32E = SensorSpec(
     name="hdl32",
     elevations_deg=tuple(10.67 - i * (4.0 / 3.0) for i in range(32)),
-    width=1024,
+    width=1088,
+    native_rows="laser",
+    native_collisions="neighbour",
 )
 
 # A 64-beam, 2048-column profile standing for the paper's high-resolution LiDAR.
@@ -100,6 +105,8 @@ LIDAR64 = SensorSpec(
     name="lidar64",
     elevations_deg=tuple(float(e) for e in np.linspace(15.0, -25.0, 64)),
     width=2048,
+    native_rows="laser",
+    native_collisions="neighbour",
 )
 
 PROFILES: dict[str, SensorSpec] = {"hdl32": HDL32E, "lidar64": LIDAR64}

@@ -91,7 +91,7 @@ def test_build_mcap_cli_equals_nuscenes_cache(
     assert mrow["source_frame_id"] == str(min(rb) * 1000)
     for t in sorted(ra):
         sa, sb = a[ra[t]], b[rb[t]]
-        check_sample(sb, K=5, H=32, W=1024)
+        check_sample(sb, K=5, H=32, W=1088)
         for key in sa:
             if key in BOX_KEYS:
                 continue
@@ -134,7 +134,7 @@ def test_unlabelled_ros2_log_builds_a_cache_with_empty_labels(sim: SimulatedScen
     assert set(cache.manifest.column("num_objects").to_pylist()) == {0}
     for i in (0, len(cache) - 1):
         sample = cache[i]
-        check_sample(sample, K=5, H=32, W=1024)
+        check_sample(sample, K=5, H=32, W=1088)
         assert sample["boxes"].shape == (0, 7, 7)
         assert (sample["cell_instance"] == -1).all()
         assert sample["valid"].any()

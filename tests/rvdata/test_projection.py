@@ -3,12 +3,16 @@ bit-for-bit agreement with a straightforward reference implementation of DESIGN.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from rvdata.projection import beam_rows, project, project_coords, project_winners, spherical
-from rvdata.sensors import HDL32E, LIDAR64, SensorSpec
+from rvdata.sensors import HDL32E as HDL32E_PROFILE
+from rvdata.sensors import LIDAR64, SensorSpec
 
+HDL32E = dataclasses.replace(HDL32E_PROFILE, width=1024)  # the hand-computed cells are for W = 1024
 W = HDL32E.width
 
 
@@ -202,3 +206,108 @@ def test_winners_and_coords_agree_with_images():
 def test_bad_shape_is_rejected():
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         project(np.zeros((4, 2)), HDL32E)
+
+
+# ---------------------------------------------------------------- laser rows, neighbour columns
+
+
+def _at(row: int, col_coord: float, r: float, spec: SensorSpec = HDL32E, phi_deg: float | None = None) -> np.ndarray:
+    """A point at column coordinate col_coord (fractional), beam row's elevation (or phi_deg)."""
+    theta = col_coord * 2 * np.pi / spec.width - np.pi
+    phi = spec.elevations_rad[row] if phi_deg is None else np.deg2rad(phi_deg)
+    return r * np.array([np.cos(phi) * np.cos(theta), np.cos(phi) * np.sin(theta), np.sin(phi)])
+
+
+def test_laser_rows_override_elevation_and_the_vertical_field():
+    pts = np.stack([
+        _at(5, 100.5, 4.0, phi_deg=float(HDL32E.elevations_deg[4])),  # parallax: looks like row 4
+        _at(31, 200.5, 3.0, phi_deg=-32.5),  # below the field, but its laser is known
+        _at(31, 300.5, 3.0, phi_deg=-32.5),  # ... unknown laser: out of the field, dropped
+        _at(7, 400.5, 0.5),  # too close
+        np.array([np.nan, 1.0, 1.0]),
+    ])
+    rows = np.array([5, 31, -1, 7, 7])
+    wins = project_winners(pts, HDL32E, rows=rows, with_point_cell=True)
+    assert wins.point_cell.tolist() == [5 * W + 100, 31 * W + 200, -1, -1, -1]
+    assert (wins.num_kept, wins.num_out_of_fov, wins.num_too_close, wins.num_nonfinite) == (2, 1, 1, 1)
+    plain = project_winners(pts, HDL32E, with_point_cell=True)  # nearest elevation
+    assert plain.point_cell[:2].tolist() == [4 * W + 100, -1]
+    with pytest.raises(ValueError, match="< H = 32"):
+        project_winners(pts, HDL32E, rows=np.array([5, 32, -1, 7, 7]))
+
+
+def test_neighbour_rule_moves_losers_to_the_nearer_free_column():
+    """Four points in cell (3, 40), exact column 40.3 (left half): the nearest keeps it, the
+    next moves left (39), the third right (41), the fourth is dropped; a point whose own
+    column coordinate is 50.7 (right half) moves right first."""
+    pts = np.stack([_at(3, 40.3, r) for r in (7.0, 5.0, 6.0, 8.0)] + [_at(3, 50.7, 4.0), _at(3, 50.2, 3.0)])
+    wins = project_winners(pts, HDL32E, neighbour=True, with_point_cell=True)
+    got = dict(zip((wins.cells % W).tolist(), wins.winners.tolist(), strict=True))
+    assert got == {39: 2, 40: 1, 41: 0, 50: 5, 51: 4}
+    assert wins.num_moved == 3
+    assert wins.num_kept - len(wins.cells) == 1  # the farthest of cell 40 found no free neighbour
+    assert wins.point_cell.tolist() == [3 * W + 41, 3 * W + 40, 3 * W + 39, 3 * W + 40, 3 * W + 51, 3 * W + 50]
+    np.testing.assert_array_equal(wins.r, np.linalg.norm(pts[wins.winners], axis=1))  # its own r
+    dropped = project_winners(pts, HDL32E)
+    assert len(dropped.cells) == 2
+    assert dropped.num_moved == 0
+
+
+def test_neighbour_rule_wraps_the_seam_and_respects_occupied_cells():
+    # column 0 (left half): the loser tries W-1 first; W-1 is taken by its own point -> column 1
+    pts = np.stack([_at(9, 0.2, 5.0), _at(9, 0.3, 6.0), _at(9, W - 0.5, 9.0), _at(9, 0.4, 7.0)])
+    wins = project_winners(pts, HDL32E, neighbour=True)
+    got = dict(zip((wins.cells % W).tolist(), wins.winners.tolist(), strict=True))
+    assert got == {0: 0, 1: 1, W - 1: 2}
+    assert wins.num_moved == 1
+    # two losers of different cells claiming one free cell (11): the smaller range wins it, the
+    # other tries its second side; exact ties go to the lower point index
+    pts = np.stack([_at(2, 10.2, 5.0), _at(2, 10.6, 6.0), _at(2, 12.2, 5.0), _at(2, 12.3, 5.5)])
+    wins = project_winners(pts, HDL32E, neighbour=True)
+    got = dict(zip((wins.cells % W).tolist(), wins.winners.tolist(), strict=True))
+    assert got == {9: 1, 10: 0, 11: 3, 12: 2}
+    pts[3] = _at(2, 12.3, 6.0)
+    wins = project_winners(pts, HDL32E, neighbour=True)
+    got = dict(zip((wins.cells % W).tolist(), wins.winners.tolist(), strict=True))
+    assert got == {10: 0, 11: 1, 12: 2, 13: 3}
+
+
+def _reference_neighbour(points: np.ndarray, spec: SensorSpec, rows: np.ndarray) -> dict[int, int]:
+    """The neighbour rule as the module docstring states it, with plain Python loops."""
+    p = np.asarray(points, np.float64)
+    h, w = spec.shape
+    r = np.linalg.norm(p, axis=1)
+    theta = np.arctan2(p[:, 1], p[:, 0])
+    theta[theta >= np.pi] = -np.pi
+    c = (theta + np.pi) * (w / (2.0 * np.pi))
+    col = c.astype(np.int64) % w
+    owner: dict[int, int] = {}
+    for i in sorted(range(len(p)), key=lambda i: (rows[i] * w + col[i], r[i], i)):
+        owner.setdefault(int(rows[i] * w + col[i]), i)
+    won = set(owner.values())
+    losers = [i for i in range(len(p)) if i not in won]
+    for second in (False, True):
+        claims: dict[int, list[int]] = {}
+        for i in losers:
+            right = (c[i] - np.floor(c[i]) >= 0.5) != second
+            cell = int(rows[i] * w + (col[i] + (1 if right else -1)) % w)
+            if cell not in owner:
+                claims.setdefault(cell, []).append(i)
+        for cell, who in claims.items():
+            owner[cell] = min(who, key=lambda i: (r[i], i))
+        won = set(owner.values())
+        losers = [i for i in losers if i not in won]
+    return owner
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_neighbour_rule_agrees_with_a_loop_reference(seed):
+    """Dense random points with laser rows (many collisions, ties and free neighbours)."""
+    rng = np.random.default_rng(seed)
+    n = (300, 600, 3000)[seed]  # sparse: many free neighbours; dense: many losers
+    rows = rng.integers(0, 4, n)
+    col_coord = rng.uniform(0, 40, n) if seed else np.round(rng.uniform(0, 40, n), 1)  # seed 0: ties
+    r = np.round(rng.uniform(2.0, 6.0, n), 1 if seed == 0 else 6)
+    pts = np.stack([_at(int(rows[i]), float(col_coord[i]), float(r[i])) for i in range(n)])
+    wins = project_winners(pts, HDL32E, rows=rows, neighbour=True)
+    assert dict(zip(wins.cells.tolist(), wins.winners.tolist(), strict=True)) == _reference_neighbour(pts, HDL32E, rows)

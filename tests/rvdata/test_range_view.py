@@ -19,13 +19,16 @@ from rvdata.contract import check_sample
 from rvdata.derive import STORED_KEYS, derive_sample, spherical_to_xyz, split_sample
 from rvdata.errors import InputError
 from rvdata.geometry.boxes import points_in_boxes, points_in_boxes_mask
-from rvdata.projection import project
+from rvdata.projection import project, project_winners
 from rvdata.range_view import SampleBuilder, count_points_in_boxes, laser_rows
 from rvdata.sensors import HDL32E
 from rvdata.warp_stats import sample_warp_loss
 from tests.factories import frame_from_points, make_boxes, make_frames
 
-H, W = HDL32E.shape
+# Hand-built sweeps below use a 1024-column spec whose cell losers are dropped (their answers
+# are worked out for that rule); the synthetic frames use the hdl32 profile itself.
+HAND = dataclasses.replace(HDL32E, width=1024, native_collisions="drop")
+H, W = HAND.shape
 STEP = 2 * np.pi / W
 
 
@@ -43,7 +46,7 @@ def _wall_points(distance_m: float, offsets: range) -> np.ndarray:
 
 
 def _two_sweep_builder() -> SampleBuilder:
-    return SampleBuilder(BuildConfig(num_sweeps=2))
+    return SampleBuilder(BuildConfig(num_sweeps=2), spec=HAND)
 
 
 def _cells(sample, key, k=0):
@@ -150,7 +153,7 @@ def _canonical_xyz(sample) -> np.ndarray:
 def test_samples_follow_the_contract(synthetic_samples, synthetic_frames):
     _, samples = synthetic_samples
     for s, f in zip(samples, synthetic_frames, strict=True):
-        check_sample(s, K=5, H=H, W=W)
+        check_sample(s, K=5, H=HDL32E.height, W=HDL32E.width)
         np.testing.assert_array_equal(s["current_SE3_sensor"], f.current_SE3_sensor)
         np.testing.assert_array_equal(s["sweep_timestamps_us"], f.sweep_timestamps_us)
         assert s["valid"].reshape(5, -1).sum(axis=1).min() > 10_000
@@ -189,9 +192,11 @@ def test_cell_points_are_raw_points(source, synthetic_frames, synthetic_samples,
             s["features"][k, 0].ravel()[v], np.linalg.norm(raw[:, :3], axis=1).astype(np.float32)
         )
         np.testing.assert_array_equal(s["features"][k, 2].ravel()[v], raw[:, 3].astype(np.float32))
-        # every cell holds the nearest of the raw points that project there (laser rows)
-        img = project(frame.points_sensor[k], HDL32E, rows=laser_rows(frame.points_sensor[k], HDL32E))
-        np.testing.assert_array_equal(img.point_index.ravel(), pi)
+        # every cell holds the nearest of the raw points that project there (laser rows,
+        # losers in a free neighbour column)
+        wins = project_winners(frame.points_sensor[k], HDL32E, rows=laser_rows(frame.points_sensor[k], HDL32E),
+                               neighbour=True)
+        np.testing.assert_array_equal(wins.paint(wins.winners, np.int32, -1), pi)
 
 
 def _moved_index(sample, k: int, dst: int) -> np.ndarray:
@@ -269,7 +274,7 @@ def test_cell_labels_and_box_points_equal_brute_force(synthetic_frames, syntheti
     for frame, s in pairs:
         boxes0 = frame.labels.boxes[:, 0].astype(np.float64)
         v = s["valid"][4].ravel()
-        expect = np.full(H * W, -1)
+        expect = np.full(HDL32E.height * HDL32E.width, -1)
         expect[v] = points_in_boxes(_canonical_xyz(s)[4][v], boxes0)
         np.testing.assert_array_equal(s["cell_instance"].ravel(), expect)
         cls = np.where(expect >= 0, frame.labels.box_class[np.maximum(expect, 0)], 0)
@@ -313,7 +318,7 @@ def test_augmented_variant(source, synthetic_frames, factory_frames):
     before = builder.stats.native_computed
     sa = builder.build(augment_frame(frame, a))
     assert builder.stats.native_computed == before + 5  # augmented sweeps are not shared
-    check_sample(sa, K=5, H=H, W=W)
+    check_sample(sa, K=5, H=HDL32E.height, W=HDL32E.width)
     np.testing.assert_array_equal(sa["augmentation"], a)
     np.testing.assert_array_equal(sa["current_SE3_sensor"], s0["current_SE3_sensor"])
     # boxes are A applied to variant 0's boxes
@@ -354,14 +359,14 @@ def test_loss_grows_with_ego_speed():
 
 def test_degenerate_frames():
     empty = frame_from_points([np.zeros((0, 3))] * 5, np.stack([np.eye(4)] * 5))
-    s = SampleBuilder(BuildConfig()).build(empty)
+    s = SampleBuilder(BuildConfig(), spec=HAND).build(empty)
     check_sample(s, K=5, H=H, W=W)
     assert not s["valid"].any()
     assert np.all(s["warp_index"] == -1)
     assert len(s["boxes"]) == 0
     one = frame_from_points([np.array([[5.0, 0.0, 0.0]])] * 5, np.stack([np.eye(4)] * 5),
                             boxes=[[5.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0]])
-    s = SampleBuilder(BuildConfig()).build(one)
+    s = SampleBuilder(BuildConfig(), spec=HAND).build(one)
     assert s["valid"].sum() == 5
     assert s["box_num_points"].tolist() == [1]
     assert s["cell_instance"][8, 512] == 0
@@ -423,3 +428,78 @@ def test_shared_work_is_bounded_and_follows_the_scene():
     assert {key[0] for key in builder._shared.warps} == {"scene-b"}
     builder.build(a[0])  # going back is correct, just not shared
     assert builder.stats.native_computed == 8 + 5 + 5
+
+
+# ---------------------------------------------------------------- native rows and native loss
+
+
+def _ringed(points_xyz: np.ndarray, rings: list[int]) -> np.ndarray:
+    """(N, 3) -> (N, 5) with intensity 7 and the given rings."""
+    p = np.zeros((len(points_xyz), 5), np.float32)
+    p[:, :3] = points_xyz
+    p[:, 3] = 7
+    p[:, 4] = rings
+    return p
+
+
+def _toward(row_el_deg: float, col: int, r: float) -> np.ndarray:
+    theta = (col + 0.5) * 2 * np.pi / W - np.pi
+    phi = np.deg2rad(row_el_deg)
+    return r * np.array([np.cos(phi) * np.cos(theta), np.cos(phi) * np.sin(theta), np.sin(phi)])
+
+
+def test_native_rows_come_from_the_laser_moved_points_from_the_elevation():
+    """A near point of laser ring 21 (row 10) seen at row 9's elevation (parallax) sits in row 10
+    of its own image; augmented (moved) sweeps and warps use nearest elevation."""
+    el = HDL32E.elevations_deg
+    near = _toward(el[9] - 0.2, 600, 3.0)  # nearest elevation: row 9
+    far = _toward(el[20], 300, 30.0)  # on its laser's nominal elevation
+    sweep = _ringed(np.stack([near, far]), [31 - 10, 31 - 20])
+    frame = frame_from_points([sweep, sweep], np.stack([np.eye(4), np.eye(4)]))
+    builder = _two_sweep_builder()
+    s = builder.build(frame)
+    assert _cells(s, "point_index", 1) == {(10, 600): 0, (20, 300): 1}
+    assert _cells(s, "warp_index") == {(9, 600): 10 * W + 600, (20, 300): 20 * W + 300}  # moved: elevation
+    assert builder.stats.native_laser_rows == 4  # sweeps 0 and 1 (the same points)
+    assert builder.stats.native_sweeps == 2
+    moved = builder.build(augment_frame(frame, np.array([0.0, 0.0, 0.0, 1e-9])))
+    assert _cells(moved, "point_index", 1) == {(9, 600): 0, (20, 300): 1}
+    assert builder.stats.native_sweeps == 2  # augmented sweeps are not the sensor's images
+    # without a recorded laser (ring NaN) the point takes the nearest elevation as well
+    sweep[:, 4] = np.nan
+    s = _two_sweep_builder().build(frame_from_points([sweep, sweep], np.stack([np.eye(4), np.eye(4)])))
+    assert _cells(s, "point_index", 1) == {(9, 600): 0, (20, 300): 1}
+
+
+@pytest.mark.parametrize("ring", [32.0, -1.0, 2.5, np.inf])
+def test_a_bad_ring_is_an_input_error_naming_the_scene(ring):
+    sweep = _ringed(np.stack([_toward(0.0, 10, 10.0), _toward(0.0, 20, 10.0)]), [23, 23])
+    sweep[1, 4] = ring
+    frame = frame_from_points([sweep, sweep], np.stack([np.eye(4), np.eye(4)]), scene="scene-ring")
+    with pytest.raises(InputError, match=r"scene scene-ring: .*point 1 has ring .*0\.\.31"):
+        _two_sweep_builder().build(frame)
+
+
+def test_native_loss_accounts_for_every_point(synthetic_frames):
+    """Every point of every distinct sweep is kept or dropped for one named reason; the synthetic
+    sweeps (every firing written, laser rows, 1088 neighbour columns) keep >= 98 % of their
+    returns, all in their laser's row."""
+    builder = SampleBuilder(BuildConfig())
+    samples = [builder.build(f) for f in synthetic_frames]
+    st = builder.stats
+    distinct = {(f.scene, i) for f in synthetic_frames for i in f.sweep_indices}
+    assert st.native_sweeps == len(distinct)
+    dropped = st.native_dropped_nonfinite + st.native_dropped_too_close + st.native_dropped_out_of_fov
+    assert st.native_kept + dropped + st.native_dropped_collision == st.native_points
+    assert st.native_dropped_out_of_fov == 0  # every point has its laser
+    assert st.native_laser_rows == st.native_kept
+    assert st.native_moved_to_neighbour > 0
+    assert st.native_worst_kept_fraction >= 0.98
+    returns = st.native_points - st.native_dropped_nonfinite - st.native_dropped_too_close
+    assert st.native_kept / returns >= 0.98
+    s = samples[-1]
+    for k in range(s["valid"].shape[0]):  # kept points sit in their laser's row
+        pi = s["point_index"][k]
+        rows = np.nonzero(pi >= 0)[0]
+        ring = synthetic_frames[-1].points_sensor[k][pi[pi >= 0], 4]
+        np.testing.assert_array_equal(rows, 31 - ring.astype(int))

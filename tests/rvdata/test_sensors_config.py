@@ -11,7 +11,8 @@ from rvdata.sensors import HDL32E, LIDAR64, SensorSpec, sensor_profile
 
 
 def test_hdl32e_profile_matches_nuscenes() -> None:
-    assert HDL32E.shape == (32, 1024)
+    assert HDL32E.shape == (32, 1088)  # >= the ~1,085 firings per turn, divisible by 4
+    assert (HDL32E.native_rows, HDL32E.native_collisions) == ("laser", "neighbour")
     assert HDL32E.elevations_deg[0] == pytest.approx(10.67)
     assert HDL32E.elevations_deg[-1] == pytest.approx(-30.67, abs=0.01)
     np.testing.assert_allclose(np.diff(HDL32E.elevations_deg), -4.0 / 3.0)
@@ -26,11 +27,21 @@ def test_hdl32e_profile_matches_nuscenes() -> None:
         ({"elevations_deg": (1.0, 2.0), "width": 8}, "descending"),
         ({"elevations_deg": (), "width": 8}, "at least one"),
         ({"elevations_deg": (1.0,), "width": 0}, "width"),
+        ({"elevations_deg": (1.0,), "width": 8, "native_rows": "ring"}, "native_rows"),
+        ({"elevations_deg": (1.0,), "width": 8, "native_collisions": "keep"}, "native_collisions"),
     ],
 )
 def test_bad_sensor_specs(kwargs: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         SensorSpec(name="bad", **kwargs)
+
+
+def test_a_spec_without_native_rules_is_an_rvcache_1_spec() -> None:
+    """rvcache.json of a 1.x cache has no native_rows / native_collisions: its native images
+    were built by nearest elevation, dropping cell losers."""
+    old = {k: v for k, v in HDL32E.to_dict().items() if not k.startswith("native_")}
+    spec = SensorSpec.from_dict({**old, "width": 1024})
+    assert (spec.native_rows, spec.native_collisions) == ("elevation", "drop")
 
 
 def test_unknown_profile_names_known_ones() -> None:

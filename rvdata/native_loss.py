@@ -1,0 +1,60 @@
+"""Native loss: where a sweep's points went when projected into its own (native) image.
+
+Per sweep ``NativeLoss``; ``summarize`` adds up per-scene counters (``BuilderStats.
+native_counters()``, as the build report stores them) and ``describe`` says it in one line
+(build summary, ``rvdata inspect``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class NativeLoss:
+    """Points of one sweep and where the native projection put them (kept + dropped = points)."""
+
+    points: int
+    kept: int  # winners of a cell
+    laser_rows: int  # kept points whose row came from their laser
+    dropped_nonfinite: int
+    dropped_too_close: int  # r < min_range_m (no-returns of sensors that write every firing)
+    dropped_out_of_fov: int  # beyond the vertical field (nearest-elevation rows only)
+    dropped_collision: int  # lost their cell to a nearer point (and found no free neighbour)
+    moved_to_neighbour: int  # kept in a neighbour column (native_collisions = "neighbour")
+
+    @property
+    def kept_fraction_of_returns(self) -> float:
+        """kept / points at or beyond min_range_m (1.0 for a sweep without such points)."""
+        returns = self.points - self.dropped_nonfinite - self.dropped_too_close
+        return self.kept / returns if returns else 1.0
+
+
+def summarize(per_scene: Iterable[Mapping[str, float]]) -> dict[str, float]:
+    """Sum native counters (worst_kept_fraction: the minimum) and add kept_fraction (kept /
+    points at or beyond min_range_m) and laser_row_fraction (of the kept points)."""
+    totals: dict[str, float] = {}
+    for stats in per_scene:
+        for k, v in stats.items():
+            if k == "worst_kept_fraction":
+                totals[k] = min(totals.get(k, 1.0), v)
+            elif k not in ("kept_fraction", "laser_row_fraction"):
+                totals[k] = totals.get(k, 0) + v
+    if totals.get("points"):
+        returns = totals["points"] - totals.get("dropped_nonfinite", 0) - totals.get("dropped_too_close", 0)
+        totals["kept_fraction"] = totals.get("kept", 0) / returns if returns else 1.0
+        totals["laser_row_fraction"] = totals.get("laser_rows", 0) / totals["kept"] if totals.get("kept") else 0.0
+    return totals
+
+
+def describe(totals: Mapping[str, float]) -> str:
+    """One line: what the native images kept and why they dropped the rest."""
+    def n(key: str) -> str:
+        return f"{int(totals.get(key, 0)):,}"
+
+    return (f"native images: kept {totals['kept_fraction']:.2%} of the points >= min range "
+            f"(worst sweep {totals.get('worst_kept_fraction', 1.0):.2%}), {totals['laser_row_fraction']:.2%} "
+            f"of them in their laser's row, {n('moved_to_neighbour')} in a neighbour column; dropped "
+            f"{n('dropped_collision')} to collisions, {n('dropped_out_of_fov')} out of the vertical field, "
+            f"{n('dropped_too_close')} too close, {n('dropped_nonfinite')} non-finite ({n('sweeps')} sweeps)")
