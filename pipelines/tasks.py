@@ -96,6 +96,7 @@ class PartResult:
     frames: int = 0
     samples: int = 0
     frame_stats: dict[str, int] = field(default_factory=dict)  # FrameStats counters
+    native_stats: dict[str, float] = field(default_factory=dict)  # BuilderStats.native_counters()
     content_hash: str | None = None
     nbytes: int | None = None
     error: str | None = None  # the message, naming scene, file and problem
@@ -211,8 +212,9 @@ def _row(frame: Frame, sample_id: str, variant: int) -> dict[str, Any]:
     }
 
 
-def _write_part(task: PartTask, stats: Any, counts: dict[str, int]) -> Any:
-    """Assemble frames, build V samples per frame, append them to the part; -> PartInfo."""
+def _write_part(task: PartTask, stats: Any, counts: dict[str, int], native: dict[str, float] | None = None) -> Any:
+    """Assemble frames, build V samples per frame, append them to the part; -> PartInfo.
+    ``native`` receives the native-image loss counters of the part's sweeps."""
     from rvdata.augment import AugmentationSampler, augment_frame
     from rvdata.cache import PartWriter
     from rvdata.frames import assemble_frames
@@ -245,6 +247,8 @@ def _write_part(task: PartTask, stats: Any, counts: dict[str, int]) -> Any:
         _check_driver()
         if counts["samples"] == 0:  # never commit a scene empty: a rerun would skip it
             raise _no_samples_error(task.plan, stats)
+        if native is not None:
+            native.update(builder.stats.native_counters())
         return writer.commit()
     except BaseException:
         writer.abort()
@@ -294,13 +298,14 @@ def _convert(task: PartTask) -> PartResult:
     os.environ.update(task.env)
     reset_peak_rss()
     counts = {"frames": 0, "samples": 0}
+    native: dict[str, float] = {}
     stats: Any = None
     scene = task.plan.scene
 
     def result(status: Literal["converted", "failed"], **fields: Any) -> PartResult:
         return PartResult(
             part_id=task.part_id, scene=scene, status=status, frames=counts["frames"],
-            samples=counts["samples"], frame_stats=_stats_dict(stats),
+            samples=counts["samples"], frame_stats=_stats_dict(stats), native_stats=dict(native),
             peak_rss_mb=peak_rss_mb(), duration_s=time.perf_counter() - start,
             worker_pid=os.getpid(), devkit_imported="nuscenes" in sys.modules, **fields,
         )
@@ -309,7 +314,7 @@ def _convert(task: PartTask) -> PartResult:
         from rvdata.frames import FrameStats
 
         stats = FrameStats()
-        info = _write_part(task, stats, counts)
+        info = _write_part(task, stats, counts, native)
     except RVDataError as e:
         logger.info("scene %s failed: %s", scene, e)  # the driver reports it
         return result("failed", error=_named(str(e), scene), error_type=type(e).__name__,

@@ -17,7 +17,7 @@ import numpy as np
 from rvdata.errors import SchemaError
 
 FORMAT_NAME = "rvcache"
-FORMAT_VERSION = "1.0.0"
+FORMAT_VERSION = "2.0.0"  # 2.0: native images by laser rows and neighbour columns (CHANGELOG)
 
 FEATURE_CHANNELS = (
     "range_m",

@@ -1,7 +1,9 @@
 """inspect_cache: a readable summary of an rvcache (``rvdata inspect CACHE``).
 
-Samples, parts, scenes, splits, variants, objects, bytes per sample, and per stored array
-its bytes on storage against its uncompressed bytes (compression ratio).
+Samples, parts, scenes, splits, variants, objects, bytes per sample, how the native images
+were built and what they lost (the sensor spec's rules; the loss counters of
+``build_report.json``, when the cache has one: the scenes of its last build run), and per
+stored array its bytes on storage against its uncompressed bytes (compression ratio).
 """
 
 from __future__ import annotations
@@ -50,6 +52,8 @@ class CacheSummary:
     total_bytes: int  # of the parts the manifest lists
     contract_bytes_per_sample: int  # uncompressed contract dict (fixed-size keys)
     arrays: tuple[ArrayBytes, ...] = field(default=())
+    native_rules: str = ""  # e.g. "rows laser, collisions neighbour"
+    native_loss: dict[str, float] = field(default_factory=dict)  # build_report.json summary.native_loss
 
     @property
     def bytes_per_sample(self) -> float:
@@ -76,6 +80,8 @@ class CacheSummary:
             f"  bytes {self.total_bytes / mb:.2f} MB, {self.bytes_per_sample / mb:.3f} MB per sample "
             f"({self.bytes_per_sample / max(1, self.contract_bytes_per_sample):.3f}x the "
             f"{self.contract_bytes_per_sample / mb:.2f} MB uncompressed contract dict)",
+            f"  native images: {self.native_rules}",
+            *([f"  {_describe_native(self.native_loss)} (build_report.json)"] if self.native_loss.get("points") else []),
             "",
             f"  {'array':22s} {'stored MB':>10s} {'raw MB':>10s} {'ratio':>7s}  codec",
         ]
@@ -83,6 +89,26 @@ class CacheSummary:
             lines.append(f"  {a.name:22s} {a.stored_bytes / mb:10.3f} {a.raw_bytes / mb:10.3f} "
                          f"{a.ratio:7.2f}  {a.codec}")
         return "\n".join(lines)
+
+
+def _describe_native(loss: dict[str, float]) -> str:
+    from rvdata.native_loss import describe
+
+    return describe(loss).removeprefix("native images: ")
+
+
+def _native(fs: Any, root: str, spec: dict[str, Any]) -> tuple[str, dict[str, float]]:
+    """(the native rules of the spec, the native loss of build_report.json or {})."""
+    sensor = spec.get("sensor", {})
+    rules = f"rows {sensor.get('native_rows', 'elevation')}, collisions {sensor.get('native_collisions', 'drop')}"
+    if not str(spec.get("format_version", "")).startswith("2."):
+        rules += f" (rvcache {spec.get('format_version')})"
+    try:
+        report = parse_json(fs.cat_file(join(root, "build_report.json")), "build_report.json", SchemaError)
+        loss = report["summary"]["native_loss"]
+        return rules, {str(k): float(v) for k, v in loss.items()} if isinstance(loss, dict) else {}
+    except (FileNotFoundError, KeyError, TypeError, ValueError, SchemaError):
+        return rules, {}  # no report, or one from before native loss was counted
 
 
 def _codec_name(meta: dict[str, Any]) -> str:
@@ -154,6 +180,7 @@ def inspect_cache(url: str, storage_options: dict[str, Any] | None = None) -> Ca
                 raw[name] += n * lay.dtype.itemsize
         total += len(fs.cat_file(f"{gpath}/zarr.json"))
     arrays = tuple(ArrayBytes(n, stored[n], raw[n], codecs[n]) for n in sorted(stored, key=lambda n: -stored[n]))
+    native = _native(fs, root, spec)
     return CacheSummary(
         url=url, format_version=spec["format_version"], source=spec["source"],
         build_id=spec["build_id"], shape=shape, samples=manifest.num_rows,
@@ -163,4 +190,6 @@ def inspect_cache(url: str, storage_options: dict[str, Any] | None = None) -> Ca
         max_objects=int(max(cols["num_objects"], default=0)), total_bytes=total,
         contract_bytes_per_sample=_contract_bytes(K, H, W),
         arrays=arrays,
+        native_rules=native[0],
+        native_loss=native[1],
     )

@@ -37,7 +37,7 @@ MANIFEST_SCHEMA = pa.schema(
         pa.field("row", pa.int32(), nullable=False),
         pa.field("part_path", pa.string(), nullable=False),
     ],
-    metadata={"format": "rvcache", "format_version": "1.0.0"},
+    metadata={"format": "rvcache", "format_version": "2.0.0"},
 )
 COLUMN_NAMES = tuple(MANIFEST_SCHEMA.names)
 WRITER_COLUMNS = ("num_objects", "part", "row", "part_path")

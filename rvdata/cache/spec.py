@@ -1,7 +1,11 @@
 """rvcache.json: the cache's self-description (format + version, sensor, config, arrays).
 
 Its JSON Schema is schemas/rvcache.schema.json. A reader refuses another major version
-with a SchemaError naming both versions; minor versions only add optional content.
+with a SchemaError naming both versions; minor versions only add optional content. This
+reader also reads rvcache 1.x (the same arrays; its native images were built by nearest
+elevation, dropping cell losers): ``read_cache_metadata`` then fills in the sensor's
+``native_rows = "elevation"`` and ``native_collisions = "drop"``, so the spec says so. A
+build into a 1.x cache is refused as a config change (its sensor spec differs) unless --force.
 """
 
 from __future__ import annotations
@@ -100,16 +104,19 @@ def major_of(version: Any, where: str) -> int:
         raise SchemaError(f"{where}: format_version {version!r} is not MAJOR.MINOR.PATCH") from None
 
 
+READABLE_MAJORS = (1, 2)  # 1.x: nearest-elevation native images (SPEC.md "Versions")
+
+
 def check_version(doc: dict[str, Any], where: str) -> None:
-    """SchemaError unless ``doc`` is an rvcache of this reader's major version."""
+    """SchemaError unless ``doc`` is an rvcache of a major version this reader reads."""
     if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
         got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise SchemaError(f"{where}: not an rvcache (format {got!r}, expected {FORMAT_NAME!r})")
     version = doc.get("format_version")
-    if major_of(version, where) != major_of(FORMAT_VERSION, "reader"):
+    if major_of(version, where) not in READABLE_MAJORS:
         raise SchemaError(
             f"{where}: cache format version {version} is not readable by this reader, which "
-            f"reads rvcache format {FORMAT_VERSION} (major {major_of(FORMAT_VERSION, 'reader')})"
+            f"reads rvcache format {FORMAT_VERSION} (majors {' and '.join(map(str, READABLE_MAJORS))})"
         )
 
 
@@ -143,4 +150,7 @@ def read_cache_metadata(fs: Any, root: str) -> dict[str, Any]:
     path = join(root, METADATA_NAME)
     doc = read_json(fs, path)
     check_metadata(doc, path)
+    if major_of(doc["format_version"], path) == 1:  # say how its native images were built
+        doc["sensor"].setdefault("native_rows", "elevation")
+        doc["sensor"].setdefault("native_collisions", "drop")
     return doc

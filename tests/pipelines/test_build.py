@@ -83,7 +83,7 @@ def test_pool_build_commits_every_scene(pool_build: Built, tiny_nuscenes: Any) -
     assert {r["variant"] for r in rows} == {0, 1}
     assert {r["scene"] for r in rows} == set(tiny_nuscenes.scene_names)
     sample = cache[len(cache) - 1]
-    check_sample(sample, K=5, H=32, W=1024)
+    check_sample(sample, K=5, H=32, W=1088)
     assert sample["augmentation"].any() == (rows[-1]["variant"] == 1)
     for s in report.converted:
         assert s.peak_rss_mb > 50  # measured in the worker (python + numpy alone is more)

@@ -76,14 +76,14 @@ def test_unknown_major_version_is_refused_naming_both(tmp_path):
     _write(str(url), _parts(1, 1))
     meta = url / "rvcache.json"
     doc = json.loads(meta.read_text())
-    doc["format_version"] = "2.0.0"
+    doc["format_version"] = "3.0.0"
     meta.write_text(json.dumps(doc))
-    with pytest.raises(SchemaError, match=r"2\.0\.0.*1\.0\.0"):
+    with pytest.raises(SchemaError, match=r"3\.0\.0.*2\.0\.0"):
         open_cache(str(url))
     rep = validate_cache(str(url))
     assert not rep.ok
-    assert "2.0.0" in rep.problems[0]
-    doc["format_version"] = "1.7.0"  # a newer minor version stays readable
+    assert "3.0.0" in rep.problems[0]
+    doc["format_version"] = "2.7.0"  # a newer minor version stays readable
     meta.write_text(json.dumps(doc))
     assert len(open_cache(str(url))) == 2
 
