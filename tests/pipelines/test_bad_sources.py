@@ -178,3 +178,28 @@ def test_empty_annotation_table_warns(copy_of: Path, caplog: pytest.LogCaptureFi
         plan_nuscenes(copy_of, VERSION, failures=[])
     assert any("sample_annotation.json" in r.getMessage() and "no annotation" in r.getMessage()
                for r in caplog.records)
+
+
+def test_scene_without_any_frame_fails_and_commits_nothing(
+    bad_dataset: dict[str, Any], tmp_path: Path
+) -> None:
+    import dataclasses
+
+    from pipelines.tasks import PartTask, convert_part, part_id_for
+    from rvdata.config import BuildConfig
+
+    good = bad_dataset["names"]["good"]
+    [plan] = plan_nuscenes(bad_dataset["root"], VERSION, scenes=[good])
+    bad = {i: "made unusable by the test" for i in range(3, plan.num_sweeps)}
+    plan = dataclasses.replace(plan, bad_sweeps=bad)  # 3 sweeps: no 0.4 s history anywhere
+    config = BuildConfig()
+    out = str(tmp_path / "cache")
+    result = convert_part(PartTask(part_id=part_id_for(good), plan=plan, config=config,
+                                   cache_url=out, sensor=config.sensor_spec.to_dict()))
+    assert result.status == "failed"
+    assert result.error_type == "InputError"
+    assert result.error is not None
+    assert good in result.error
+    assert "no frame of this scene could be built" in result.error
+    assert "made unusable by the test" in result.error
+    assert list_committed_parts(out) == {}
