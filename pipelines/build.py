@@ -45,6 +45,7 @@ from pipelines.store import (
     CacheState,
     StorageError,
     check_compatible,
+    check_not_foreign,
     inspect_cache_dir,
     remove_cache,
     staged_leftovers,
@@ -156,7 +157,7 @@ def build_cache(
     """
     url = normalize_url(options.out)
     storage = dict(config.storage)
-    inspect_cache_dir(url, storage)  # refuse a foreign folder before writing a lease into it
+    check_not_foreign(url, storage)  # refuse a foreign folder before writing a lease into it
     with Lease(url, storage, command=command_line(), break_lease=options.break_lease) as lease:
         return _build_leased(planner, source=source, config=config, options=options,
                              read_sweep=read_sweep, source_config=source_config, lease=lease)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from pipelines.lease import Lease
-from pipelines.store import LEASE_NAME, inspect_cache_dir, storage_errors
+from pipelines.store import LEASE_NAME, check_not_foreign, storage_errors
 from rvdata.cache.layout import GROUP_SUFFIX, PARTS_DIR, cache_fs, join
 from rvdata.errors import ConfigError
 
@@ -81,9 +81,9 @@ def collect_garbage(url: str, storage: Mapping[str, Any] | None = None, *,
     fs, root = cache_fs(url, storage)
     if not fs.exists(root):
         raise ConfigError(f"{url}: no such cache")
-    state = inspect_cache_dir(url, storage)  # refuses a folder that is not an rvcache
-    if not state.has_metadata and not state.committed:
-        raise ConfigError(f"{url}: not an rvcache (no rvcache.json and no committed part)")
+    names = check_not_foreign(url, storage)  # refuses a folder that is not an rvcache
+    if not names or not names & {"rvcache.json", "parts"}:
+        raise ConfigError(f"{url}: not an rvcache (no rvcache.json and no parts folder)")
     with Lease(url, storage, command="rvdata gc", break_lease=break_lease):
         live, damaged = referenced_groups(url, storage)
         fs.invalidate_cache()

@@ -71,13 +71,14 @@ def _fs(url: str, storage: Mapping[str, Any]) -> tuple[Any, str]:
     return cache_fs(url, dict(storage))  # S3: with retries (layout.S3_RETRY_DEFAULTS)
 
 
-def inspect_cache_dir(url: str, storage: Mapping[str, Any]) -> CacheState:
-    """The state of the output location; ConfigError when it is something else."""
+def check_not_foreign(url: str, storage: Mapping[str, Any]) -> set[str] | None:
+    """The names at the output location (None if it does not exist); ConfigError when it is
+    a file or a folder holding anything but cache entries (a build never writes there, not
+    even its lease)."""
     fs, path = _fs(url, storage)
     fs.invalidate_cache()  # listings cached by an earlier build in this process are stale
-    empty = CacheState(has_metadata=False, stored_config=None)
     if not fs.exists(path):
-        return empty
+        return None
     if not fs.isdir(path):
         raise ConfigError(f"{url}: exists and is a file, not a cache folder")
     names = {p.rstrip("/").rsplit("/", 1)[-1] for p in fs.ls(path, detail=False)}
@@ -87,6 +88,14 @@ def inspect_cache_dir(url: str, storage: Mapping[str, Any]) -> CacheState:
             f"{url}: exists and is not an rvcache (it holds {', '.join(foreign[:5])}); "
             "choose a new or empty --out"
         )
+    return names
+
+
+def inspect_cache_dir(url: str, storage: Mapping[str, Any]) -> CacheState:
+    """The state of the output location; ConfigError when it is something else."""
+    fs, path = _fs(url, storage)
+    empty = CacheState(has_metadata=False, stored_config=None)
+    names = check_not_foreign(url, storage)
     if not names:
         return empty
     committed, damaged = _committed_parts(url, storage, fs, path)
