@@ -6,6 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
+from pipelines.commands.args import non_negative_int, positive_int
 from rvmodel.config import FUSIONS, TrainConfig
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "train-tiny.toml"
@@ -17,9 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--out", required=True, type=Path, help="run directory (checkpoint, metrics.csv)")
     p.add_argument("--fusion", choices=FUSIONS, help="override model.fusion")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="train TOML (default: tiny)")
-    p.add_argument("--steps", type=int, help="override train.steps (total, also when resuming)")
+    p.add_argument("--steps", type=positive_int, help="override train.steps (total, also when resuming)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    p.add_argument("--eval-every", type=int, metavar="N",
+    p.add_argument("--eval-every", type=non_negative_int, metavar="N",
                    help="override train.eval_every: held-out AP / L2 every N steps into metrics.csv and "
                         "OUT/learning_curve.png (0: never)")
     p.add_argument("--eval-split", action="append", default=None, metavar="SPLIT",
@@ -29,21 +30,21 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
+    from pipelines.progress import Progress
     from rvmodel.train import train
 
     cfg = TrainConfig.from_toml(args.config).with_overrides(
         fusion=args.fusion, steps=args.steps, eval_every=args.eval_every,
         eval_split=None if args.eval_split is None else tuple(args.eval_split))
     rank0 = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 shows a bar
-    bar = None if args.no_progress or not rank0 else tqdm(total=cfg.train.steps, unit="step", dynamic_ncols=True)
+    # a bar on a terminal, a line every 10 s in a log (pipelines.progress)
+    bar = None if args.no_progress or not rank0 else Progress(cfg.train.steps, unit="step",
+                                                              desc="train")
 
     def progress(step: int, total: int, row: dict[str, float]) -> None:
         if bar is not None:
-            bar.n = step
-            bar.set_postfix(loss=f"{row['loss']:.4f}", lr=f"{row['lr']:.1e}", refresh=False)
-            bar.refresh()
+            bar.postfix(f"loss={row['loss']:.4f}, lr={row['lr']:.1e}")
+            bar.set(step)
 
     try:
         train(args.cache, args.out, cfg, resume=args.resume, progress=progress)
