@@ -15,7 +15,9 @@ Notation: N: samples of a part, M_max: objects of the part's fullest sample.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Literal
 
 import crc32c as _crc32c
@@ -204,18 +206,18 @@ class ChunkLayout:
     def index_bytes(self) -> int:
         return self.samples_per_shard * INDEX_ENTRY_BYTES + 4
 
-    @property
+    @cached_property
     def items(self) -> int:
-        return int(np.prod(self.inner[1:], dtype=np.int64))
+        return math.prod(self.inner[1:])
 
-    @property
+    @cached_property
     def raw_nbytes(self) -> int:
         """Decoded bytes of one chunk (strings: the most the format allows)."""
         if self.dtype == object:
             return 4 + self.items * (4 + MAX_BOX_ID_BYTES)
         return self.items * self.dtype.itemsize
 
-    @property
+    @cached_property
     def max_chunk_bytes(self) -> int:
         """The largest a stored inner chunk (compressed + crc32c) of this array can be."""
         n = self.raw_nbytes
