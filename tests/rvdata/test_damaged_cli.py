@@ -58,8 +58,10 @@ def test_every_command_fails_in_one_line(damage, tiny_cache, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert code == 1, (name, code, err)
         lines = [ln for ln in err.splitlines() if not ln.startswith(("INFO", "WARNING", "DEBUG"))]
-        assert len(lines) == 1 and re.search(pattern, lines[0]), (name, err)
+        assert len(lines) == 1, (name, err)
+        assert re.search(pattern, lines[0]), (name, err)
     # validate reports it (exit 1) instead of a traceback
     assert rvdata_main(["validate", str(root)]) == 1
     report = capsys.readouterr().err
-    assert "problem" in report and re.search(pattern, report), report
+    assert "problem" in report
+    assert re.search(pattern, report), report

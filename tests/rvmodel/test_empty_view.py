@@ -33,9 +33,12 @@ def test_cell_predictions_of_an_empty_view_are_empty() -> None:
     valid = torch.zeros(B, H, W, dtype=torch.bool)
     valid[1, 2, 3] = True
     empty, one = cell_predictions(outputs, torch.zeros(B, 6, H, W), valid)
-    assert empty.boxes.shape == (0, 7, 5) and empty.log_sigma.shape == (0, 7, 2)
-    assert empty.class_prob.shape == (0, C + 1) and empty.cell.numel() == 0
-    assert one.boxes.shape == (1, 7, 5) and one.log_sigma.shape == (1, 7, 2)
+    assert empty.boxes.shape == (0, 7, 5)
+    assert empty.log_sigma.shape == (0, 7, 2)
+    assert empty.class_prob.shape == (0, C + 1)
+    assert empty.cell.numel() == 0
+    assert one.boxes.shape == (1, 7, 5)
+    assert one.log_sigma.shape == (1, 7, 2)
 
 
 def test_empty_view_gives_no_detections_and_its_ground_truth_is_missed() -> None:
@@ -52,5 +55,6 @@ def test_empty_view_gives_no_detections_and_its_ground_truth_is_missed() -> None
     m = measure(model, [blind], [0], ego_speed_mps=np.array([5.0]), decode_config=everything)
     assert m["num_samples"] == 1
     (res,) = m["classes"].values()
-    assert res["num_gt"] == 3 and res["num_det"] == 0  # all three objects missed
+    assert res["num_gt"] == 3
+    assert res["num_det"] == 0
     assert all(v in (0.0, None) for v in res["ap"].values())
