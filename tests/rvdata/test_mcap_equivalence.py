@@ -157,3 +157,24 @@ def test_samples_agree(logs: dict[str, Path], nuscenes_frames: list[Frame], name
         inv_b = np.full(len(ib) + 1, -1)
         inv_b[ib] = np.arange(len(ib))
         np.testing.assert_array_equal(inv_a[a["cell_instance"]], inv_b[b["cell_instance"]])
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_clouds_carry_the_laser_as_a_uint16_ring(logs: dict[str, Path], flavour: str) -> None:
+    """As Velodyne / Ouster ROS 2 drivers write it: read back as the raw file's ring column."""
+    from rvdata.sources.mcap_decode import decoder_for
+
+    plan = _mcap_plan(logs, flavour)
+    loc = plan.sweep_locator
+    with open(logs[flavour], "rb") as f:
+        from mcap.reader import make_reader
+
+        reader = make_reader(f)
+        schema, _, message = next(reader.iter_messages(topics=["/lidar_top"]))
+    msg = decoder_for(schema.name, schema.encoding, "protobuf" if flavour == "foxglove" else "cdr",
+                      schema.data)(message.data)
+    ring = {f.name: f for f in msg.fields}["ring"]
+    assert (ring.type if flavour == "foxglove" else ring.datatype) == (3 if flavour == "foxglove" else 4)  # UINT16
+    points = read_mcap_sweep(plan, 0)
+    assert loc["fields"]["ring"] == "ring"
+    assert set(np.unique(points[:, 4])) == set(range(32))

@@ -72,7 +72,6 @@ def test_a_group_of_another_major_version_than_rvcache_json_is_refused(tmp_path:
     doc = json.loads(meta.read_text())
     doc["format_version"] = "1.0.0"  # parts still say 2.0.0: a mixed cache is not read silently
     meta.write_text(json.dumps(doc))
+    cache = open_cache(str(url))
     with pytest.raises(SchemaError, match=r"2\.0\.0.*1\.0\.0|1\.0\.0.*2\.0\.0"):
-        cache = open_cache(str(url))
-        for i in range(len(cache)):
-            cache[i]
+        cache[0]

@@ -275,7 +275,7 @@ def test_neighbour_rule_wraps_the_seam_and_respects_occupied_cells():
 def _reference_neighbour(points: np.ndarray, spec: SensorSpec, rows: np.ndarray) -> dict[int, int]:
     """The neighbour rule as the module docstring states it, with plain Python loops."""
     p = np.asarray(points, np.float64)
-    h, w = spec.shape
+    w = spec.width
     r = np.linalg.norm(p, axis=1)
     theta = np.arctan2(p[:, 1], p[:, 0])
     theta[theta >= np.pi] = -np.pi
