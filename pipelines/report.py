@@ -44,6 +44,7 @@ class SceneOutcome:
     frames: int = 0
     samples: int = 0
     frame_stats: dict[str, int] = field(default_factory=dict)
+    native_stats: dict[str, float] = field(default_factory=dict)  # native-image loss of its sweeps
     bad_sweeps: dict[str, str] = field(default_factory=dict)  # sweep index -> reason
     content_hash: str | None = None
     peak_rss_mb: float = 0.0
@@ -60,7 +61,7 @@ class SceneOutcome:
             scene=r.scene, part_id=r.part_id, status=r.status, reason=r.error,
             error_type=r.error_type, error_path=r.error_path,
             stage=None if r.ok else "convert", frames=r.frames, samples=r.samples,
-            frame_stats=dict(r.frame_stats), bad_sweeps={str(k): v for k, v in bad_sweeps.items()},
+            frame_stats=dict(r.frame_stats), native_stats=dict(r.native_stats), bad_sweeps={str(k): v for k, v in bad_sweeps.items()},
             content_hash=r.content_hash, peak_rss_mb=round(r.peak_rss_mb, 1),
             duration_s=round(r.duration_s, 3), traceback=r.traceback,
         )
@@ -123,6 +124,13 @@ class BuildReport:
                 totals[k] = totals.get(k, 0) + v
         return totals
 
+    def native_totals(self) -> dict[str, float]:
+        """Native-image loss counters summed over the scenes converted by this run (the worst
+        sweep's kept fraction: the minimum), with the fractions derived from them."""
+        from rvdata.native_loss import summarize
+
+        return summarize(s.native_stats for s in self.converted)
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["report_version"] = REPORT_VERSION
@@ -136,6 +144,7 @@ class BuildReport:
             "frames_converted": self.frames,
             "samples_converted": sum(s.samples for s in self.converted),
             "frame_counters": self.frame_totals(),
+            "native_loss": self.native_totals(),
             "worker_peak_rss_mb_max": max(workers_rss, default=0.0),
         }
         d["failed"] = [{"scene": s.scene, "stage": s.stage, "error_type": s.error_type,
@@ -157,6 +166,11 @@ class BuildReport:
             f"{self.parts_in_manifest} parts; {self.duration_s:.1f} s "
             f"(planning {self.planning_s:.1f} s) -> {self.cache_url}",
         ]
+        native = self.native_totals()
+        if native.get("points"):
+            from rvdata.native_loss import describe
+
+            lines.append("  " + describe(native))
         lines += [f"  FAILED {s.scene}: {s.reason}" for s in self.failed]
         if self.staged_leftovers:
             lines.append(f"  {len(self.staged_leftovers)} unreferenced part attempt folders "
