@@ -1,0 +1,53 @@
+"""The build reports the native images' loss per scene and in its summary; inspect shows it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from pipelines.build import build_nuscenes
+from pipelines.report import read_report
+from rvdata.cache import inspect_cache
+
+
+@pytest.fixture(scope="module")
+def one_scene_build(tiny_nuscenes: Any, tmp_path_factory: pytest.TempPathFactory) -> str:
+    out = tmp_path_factory.mktemp("native") / "cache"
+    report = build_nuscenes(tiny_nuscenes.dataroot, tiny_nuscenes.version, out=str(out), workers=1,
+                            quiet=True, scenes=[tiny_nuscenes.scene_names[0]])
+    assert report.exit_code == 0
+    return str(out)
+
+
+def test_build_report_counts_every_point_of_the_native_images(one_scene_build: str) -> None:
+    doc = read_report(one_scene_build)
+    (scene,) = doc["scenes"]
+    per_scene = scene["native_stats"]
+    total = doc["summary"]["native_loss"]
+    for key in ("points", "kept", "laser_rows", "dropped_collision", "dropped_too_close", "sweeps"):
+        assert total[key] == per_scene[key]
+    dropped = sum(per_scene[k] for k in ("dropped_nonfinite", "dropped_too_close", "dropped_out_of_fov",
+                                         "dropped_collision"))
+    assert per_scene["kept"] + dropped == per_scene["points"]
+    # every firing written: the no-returns (about a quarter of the points) are "too close"
+    assert 0.2 < per_scene["dropped_too_close"] / per_scene["points"] < 0.45
+    assert per_scene["sweeps"] > 20
+    # issue 15's targets on sweeps that carry rings
+    assert total["laser_row_fraction"] >= 0.999
+    assert total["kept_fraction"] >= 0.98
+    assert total["worst_kept_fraction"] >= 0.98
+
+
+def test_inspect_shows_the_native_rules_and_loss(one_scene_build: str) -> None:
+    summary = inspect_cache(one_scene_build)
+    text = summary.to_text()
+    assert "native images: rows laser, collisions neighbour" in text
+    assert f"kept {summary.native_loss['kept_fraction']:.2%} of the points >= min range" in text
+    assert summary.to_dict()["native_loss"]["points"] == read_report(one_scene_build)["summary"]["native_loss"]["points"]
+    Path(one_scene_build, "build_report.json").unlink()  # a cache copied without its report
+    bare = inspect_cache(one_scene_build)
+    assert bare.native_loss == {}
+    assert "native images: rows laser, collisions neighbour" in bare.to_text()
+    assert "(build_report.json)" not in bare.to_text()
