@@ -1,8 +1,11 @@
 """Raw LiDAR sweep files: nuScenes ``.pcd.bin`` reading and the non-finite point check.
 
 A nuScenes ``.pcd.bin`` is a headerless little-endian float32 array of N rows of
-(x, y, z, intensity, ring) in the sensor frame. Rows are returned exactly as stored:
-``point_index`` in the cache indexes them, so nothing is dropped here.
+(x, y, z, intensity, ring) in the sensor frame: ring is the laser that fired the point
+(a whole number, 0 = the lowest laser; native images put it in row H-1-ring), and every
+firing is written, no-returns as points within 1 m of the origin. Rows are returned exactly
+as stored: ``point_index`` in the cache indexes them, so nothing is dropped here (the ring
+is checked where H is known, rvdata.range_view.laser_rows).
 
 Notation: N: points of one sweep.
 """
