@@ -248,6 +248,9 @@ def layout_from_metadata(name: str, meta: dict[str, Any], where: str = "") -> Ch
         if len(codecs) != 1 or codecs[0]["name"] != "sharding_indexed":
             raise SchemaError(f"{where}: expected one sharding_indexed codec")
         cfg = codecs[0]["configuration"]
+        for c in [codecs[0], *cfg["codecs"], *cfg["index_codecs"]]:  # what zarr-python requires
+            if not set(c) <= {"name", "configuration"} or not isinstance(c.get("configuration", {}), dict):
+                raise SchemaError(f"{where}: codec entry {c!r} is not {{name, configuration}}")
         shape = _int_tuple(meta["shape"], "shape", where)
         inner = _int_tuple(cfg["chunk_shape"], "inner chunk_shape", where)
         shard = _int_tuple(meta["chunk_grid"]["configuration"]["chunk_shape"], "shard chunk_shape", where)

@@ -286,9 +286,19 @@ def _check_samples(url: str, storage_options: dict[str, Any] | None, khw: tuple[
         return
     ids = cache.manifest.column("sample_id").to_pylist()
     nobj = cache.manifest.column("num_objects").to_pylist()
+    groups = cache.manifest.column("part_path").to_pylist()
+    first_of: dict[str, int] = {}
+    for i, g in enumerate(groups):
+        first_of.setdefault(g, i)
     for i in range(len(cache)):
         try:
             s = cache[i]
+            if first_of[groups[i]] == i:  # plain zarr-python reads the part's metadata alike
+                rep.count("samples read with zarr-python")
+                z = cache.read_zarr(i)
+                if any((list(z[k]) != list(s[k])) if s[k].dtype == object else
+                       (z[k].dtype != s[k].dtype or z[k].tobytes() != s[k].tobytes()) for k in s):
+                    rep.add(f"sample {ids[i]!r}: zarr-python reads other values than the fast path")
             check_sample(s, K=K, H=H, W=W, where=f"sample {ids[i]!r}")
             if len(s["boxes"]) != nobj[i]:
                 rep.add(f"sample {ids[i]!r}: {len(s['boxes'])} objects, manifest says {nobj[i]}")
