@@ -12,8 +12,9 @@ every firing is written, 32 points per firing in firing order, no-returns includ
 ray's optical centre, within 1 m of the origin, intensity 0; rays blocked by the ego's own
 body are no-returns too); the number of firings varies by a few from sweep to sweep and
 their azimuths jitter; each laser's optical centre sits a few centimetres above or below
-the frame origin (``LaserOptics``), so near points lie off their laser's nominal elevation
-as seen from the origin (the parallax that makes nearest-elevation rows misplace them).
+the frame origin and its true elevation is a fraction of a degree off the nominal one
+(``LaserOptics``), so near points lie off their laser's nominal elevation as seen from the
+origin (the parallax that makes nearest-elevation rows misplace them).
 
 Notation: H: beams, F: firings, N: boxes, P: points.
 """
