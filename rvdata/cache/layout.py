@@ -16,16 +16,23 @@ path serves every fsspec URL.
 from __future__ import annotations
 
 import json
+import logging
 import os
+import random
 import re
+import time
 import uuid
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
 from rvdata.cache.limits import GROUP_RE, MAX_JSON_BYTES
 from rvdata.errors import ConfigError, SchemaError
+
+logger = logging.getLogger(__name__)
+T = TypeVar("T")
 
 METADATA_NAME = "rvcache.json"
 MANIFEST_NAME = "manifest.parquet"
@@ -76,6 +83,28 @@ def with_retry_defaults(url: str, storage_options: dict[str, Any] | None) -> dic
     config.setdefault("retries", dict(S3_RETRY_DEFAULTS))
     options["config_kwargs"] = config
     return options
+
+
+# Errors a retry cannot mend: the object is not there or not ours to read.
+_PERMANENT = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+
+def retry_reads(read: Callable[[], T], *, what: str, attempts: int = 4,
+                first_wait_s: float = 0.5) -> T:
+    """``read()``, again after about 0.5, 1, 2 s while it raises a transient OSError: our
+    own retry around the byte-range reads of object stores, on top of botocore's and
+    s3fs's (a reply cut mid-body after their retries, a dropped connection pool)."""
+    for attempt in range(attempts - 1):
+        try:
+            return read()
+        except _PERMANENT:
+            raise
+        except OSError as e:
+            wait = first_wait_s * 2**attempt * (0.5 + random.random())
+            logger.warning("%s: %s (retry %d of %d in %.1f s)", what, e, attempt + 1,
+                           attempts - 1, wait)
+            time.sleep(wait)
+    return read()
 
 
 def cache_fs(url: str, storage_options: dict[str, Any] | None = None) -> tuple[Any, str]:

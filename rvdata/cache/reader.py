@@ -43,6 +43,7 @@ from rvdata.cache.layout import (
     join,
     parse_json,
     resolve,
+    retry_reads,
 )
 from rvdata.cache.limits import check_shape
 from rvdata.cache.manifest import manifest_problems, read_manifest_file
@@ -327,7 +328,8 @@ class Cache:
                 with open(p, "rb") as f:
                     out[p] = f.read()
             return out
-        blobs = self.fs.cat(paths, on_error="raise")
+        blobs = retry_reads(lambda: self.fs.cat(paths, on_error="raise"),
+                            what=f"{self.url}: reading {len(paths)} files")
         return {p: blobs[p] if p in blobs else blobs[self.fs._strip_protocol(p)] for p in paths}
 
     def _read_ranges(self, ranges: list[tuple[str, int, int]], part: _Part, row: int) -> list[bytes]:
@@ -339,8 +341,9 @@ class Cache:
                 for path, start, end in ranges:
                     out.append(os.pread(self._fd(path), end - start, start))
             else:
-                out = list(self.fs.cat_ranges([r[0] for r in ranges], [r[1] for r in ranges],
-                                              [r[2] for r in ranges], on_error="raise"))
+                out = retry_reads(lambda: list(self.fs.cat_ranges(
+                    [r[0] for r in ranges], [r[1] for r in ranges], [r[2] for r in ranges],
+                    on_error="raise")), what=f"{part.where(row)}: reading shard ranges")
         except FileNotFoundError as e:
             raise CorruptionError(f"{part.where(row)}: missing file ({e})") from None
         except IsADirectoryError as e:

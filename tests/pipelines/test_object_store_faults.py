@@ -101,3 +101,28 @@ def test_training_stream_through_faults_equals_a_fault_free_stream(
     assert n == clean_build.samples_in_manifest
     assert faulty_s3.plan.counts["error"] > before.get("error", 0)
     assert faulty_s3.plan.counts["reset"] > before.get("reset", 0)
+
+
+def test_range_reads_retry_transient_errors_only(caplog: pytest.LogCaptureFixture) -> None:
+    from rvdata.cache.layout import retry_reads
+
+    calls: list[int] = []
+
+    def flaky() -> bytes:
+        calls.append(1)
+        if len(calls) < 3:
+            raise ConnectionResetError(104, "Connection reset by peer")
+        return b"shard bytes"
+
+    assert retry_reads(flaky, what="part p, shard 0", first_wait_s=0.01) == b"shard bytes"
+    assert len(calls) == 3
+    assert sum("retry" in r.getMessage() for r in caplog.records) == 2
+
+    def missing() -> bytes:
+        calls.append(1)
+        raise FileNotFoundError("parts/p.zarr/features/c/0")
+
+    calls.clear()
+    with pytest.raises(FileNotFoundError):
+        retry_reads(missing, what="part p", first_wait_s=0.01)
+    assert len(calls) == 1  # a missing object is damage, not a hiccup: no retry
