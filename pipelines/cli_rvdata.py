@@ -47,7 +47,10 @@ def run(prog: str, commands: tuple[str, ...], package: str, argv: list[str] | No
     except BrokenPipeError:
         return _quiet_broken_pipe()
     except ConfigError as e:
-        print(f"{prog}: config error: {e}", file=sys.stderr)
+        from pipelines.lease import LeaseHeldError
+
+        kind = "cache busy" if isinstance(e, LeaseHeldError) else "config error"
+        print(f"{prog}: {kind}: {e}", file=sys.stderr)
         return 2
     except RVDataError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
