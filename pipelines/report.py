@@ -144,6 +144,9 @@ class BuildReport:
             "frames_converted": self.frames,
             "samples_converted": sum(s.samples for s in self.converted),
             "frame_counters": self.frame_totals(),
+            # sweeps the planner found unusable (no pose, bad chunk CRC, ...) in converted
+            # scenes: the frames that needed them are in frame_counters.skipped_bad_sweep
+            "sweeps_unusable": _unusable(self.converted),
             "native_loss": self.native_totals(),
             "worker_peak_rss_mb_max": max(workers_rss, default=0.0),
         }
@@ -155,6 +158,10 @@ class BuildReport:
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=False)
 
+    def _unusable_text(self) -> str:
+        n = _unusable(self.converted)
+        return f"; {n} unusable sweeps" if n else ""
+
     def summary_text(self) -> str:
         """A few lines for the terminal."""
         totals = self.frame_totals()
@@ -162,7 +169,7 @@ class BuildReport:
         lines = [
             f"rvdata build: {len(self.converted)} scenes converted, {len(self.skipped)} "
             f"already committed, {len(self.failed)} failed; {self.frames} frames "
-            f"({skipped_frames} skipped), {self.samples_in_manifest} samples in "
+            f"({skipped_frames} skipped{self._unusable_text()}), {self.samples_in_manifest} samples in "
             f"{self.parts_in_manifest} parts; {self.duration_s:.1f} s "
             f"(planning {self.planning_s:.1f} s) -> {self.cache_url}",
         ]
@@ -177,6 +184,11 @@ class BuildReport:
                          "(interrupted writes; invisible to readers) are listed in the report")
         lines.append(f"  report: {report_url(self.cache_url)}")
         return "\n".join(lines)
+
+
+def _unusable(scenes: tuple[SceneOutcome, ...]) -> int:
+    """Sweeps the planner found unusable in these scenes (their bad_sweeps)."""
+    return sum(len(s.bad_sweeps) for s in scenes)
 
 
 def report_url(cache_url: str) -> str:

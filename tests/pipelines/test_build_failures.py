@@ -119,6 +119,7 @@ def test_missing_ego_pose_skips_and_counts_its_frames(
     assert any("ego pose" in reason for reason in s["bad_sweeps"].values())
     counters = broken_build["report"]["summary"]["frame_counters"]
     assert counters["skipped_bad_sweep"] == s["frame_stats"]["skipped_bad_sweep"]
+    assert broken_build["report"]["summary"]["sweeps_unusable"] == len(s["bad_sweeps"])
 
 
 def test_good_scenes_are_committed_and_readable(
