@@ -228,3 +228,28 @@ def test_render_index_out_of_range_is_one_line(built: str, tmp_path: Path,
     err = capsys.readouterr().err
     assert "out of range" in err
     assert "Traceback" not in err
+
+
+def test_gc_on_s3(built: str, s3_server: Any) -> None:
+    import uuid
+
+    from pipelines.gc import collect_garbage
+
+    url = s3_server.url(uuid.uuid4().hex[:12])
+    fs = s3_server.filesystem()
+    root = url.removeprefix("s3://")
+    fs.put(built + "/", root + "/", recursive=True)
+    info = next(iter(list_committed_parts(built).values()))
+    orphan = f"parts/{info.part_id}.0123456789ab.zarr"
+    fs.put(f"{built}/{info.group}/", f"{root}/{orphan}/", recursive=True)
+    fs.invalidate_cache()
+    storage = s3_server.storage_options
+    dry = collect_garbage(url, storage, dry_run=True)
+    assert dry.removed == (orphan,)
+    result = collect_garbage(url, storage)
+    assert result.removed == (orphan,)
+    fs.invalidate_cache()
+    assert not fs.exists(f"{root}/{orphan}")
+    assert fs.exists(f"{root}/{info.group}/zarr.json")
+    assert read_lease(url, storage) is None
+    assert len(open_cache(url, **storage)) == len(open_cache(built))
