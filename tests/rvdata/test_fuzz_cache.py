@@ -11,7 +11,8 @@ read_many, zarr-python), validate, validate --deep and inspect. Required of ever
 * no file outside the cache root is opened (an audit hook watches every ``open``);
 * whatever the reader refuses, ``validate --deep`` reports.
 The named cases include every probe of issue 17; the default run adds a few seeded random
-mutations (seconds), ``-m slow`` several hundred.
+mutations (bytes flipped or cut; one hostile value in a manifest cell or a JSON leaf),
+``-m slow`` six hundred.
 """
 
 from __future__ import annotations
@@ -261,6 +262,50 @@ def _random_mutation(seed: int) -> Mutation:
     return mutate
 
 
+_HOSTILE: list[Any] = [-1, 0, 1, 7, 2**31 - 1, 2**40, 10**9, 1.5, True, None, "", "../x", "/etc",
+                       "parts/../../elsewhere/x.zarr", [], {}, [2**40], "zstd", "string"]
+_HOSTILE_COLUMNS = {"string": ["", "../../elsewhere/x.zarr", "scene-a/0/0", "parts/scene-b.000000000000.zarr",
+                               "scene-b", "\x00", "x" * 300],
+                    "int": [-1, 0, 1, 2, 4, 2**28, 2**31 - 1, -(2**31)], "bool": [True, False],
+                    "double": [0.0, -1.0, float("nan"), 1e300]}
+
+
+def _leaves(doc: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    if isinstance(doc, dict):
+        return [p for k, v in doc.items() for p in _leaves(v, (*path, k))] or [path]
+    if isinstance(doc, list):
+        return [p for i, v in enumerate(doc) for p in _leaves(v, (*path, i))] or [path]
+    return [path]
+
+
+def _random_structured(seed: int) -> Mutation:
+    """One hostile value put into a random manifest cell or a random leaf of a JSON file."""
+    def mutate(root: Path) -> None:
+        rng = random.Random(seed)
+        if rng.random() < 0.35:
+            rows = _rows(root)
+            field = rng.choice(MANIFEST_SCHEMA)
+            kind = {"string": "string", "bool": "bool", "double": "double"}.get(str(field.type), "int")
+            value = rng.choice(_HOSTILE_COLUMNS[kind])
+            if str(field.type) == "int32" and not -(2**31) <= value < 2**31:
+                value = -1
+            rng.choice(rows)[field.name] = value
+            _put_rows(root, rows)
+            return
+        files = sorted(p for p in root.rglob("*.json"))
+        path = rng.choice(files)
+        doc = json.loads(path.read_text())
+        leaf = rng.choice(_leaves(doc))
+        if not leaf:
+            return
+        target = doc
+        for k in leaf[:-1]:
+            target = target[k]
+        target[leaf[-1]] = rng.choice(_HOSTILE)
+        path.write_text(json.dumps(doc))
+    return mutate
+
+
 # ------------------------------------------------------------------------------ running
 @pytest.fixture(scope="module")
 def pristine(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -339,14 +384,17 @@ def test_named_damage_reads_correctly_or_fails_in_one_line(pristine, tmp_path):
 
 
 def test_random_damage_default(pristine, tmp_path):
-    results = run_cases(pristine, tmp_path, [(f"random{i}", _random_mutation(i)) for i in range(12)], timeout=240)
+    cases = [(f"random{i}", _random_mutation(i)) for i in range(10)]
+    cases += [(f"structured{i}", _random_structured(i)) for i in range(10)]
+    results = run_cases(pristine, tmp_path, cases, timeout=240)
     findings = _findings(results)
     assert not findings, "\n".join(findings)
 
 
 @pytest.mark.slow
 def test_random_damage_long(pristine, tmp_path):
-    results = run_cases(pristine, tmp_path, [(f"random{i}", _random_mutation(i)) for i in range(12, 412)],
-                        timeout=1800)
+    cases = [(f"random{i}", _random_mutation(i)) for i in range(10, 310)]
+    cases += [(f"structured{i}", _random_structured(i)) for i in range(10, 310)]
+    results = run_cases(pristine, tmp_path, cases, timeout=1800)
     findings = _findings(results)
     assert not findings, "\n".join(findings)
