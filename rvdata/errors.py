@@ -30,4 +30,5 @@ class ConfigError(RVDataError):
 
 
 class CorruptionError(RVDataError):
-    """Stored bytes do not match their checksum; the message names the part and sample."""
+    """Stored data is damaged or missing (a checksum, a size, a chunk never written, a lost
+    file or group); the message names the part and sample."""

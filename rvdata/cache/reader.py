@@ -6,6 +6,12 @@ concurrent ``cat_ranges`` on object storage), a crc32c check, decompression stra
 one allocation holding the whole sample, and rvdata.derive for the derived keys.
 ``Cache.read_zarr(i)`` reads the same sample through zarr-python (the reference path).
 
+A cache is untrusted input (schemas/SPEC.md sections 1 and 9): every path it names must stay
+inside its root, every size and count it declares is bounded (rvdata/cache/limits.py)
+before anything is allocated or read with it, a listed sample whose chunk is missing is a
+CorruptionError on every read path (zarr-python alone would return fill values), and the
+manifest's bytes reach pyarrow as a buffer, never as a Python file object.
+
 Notation: K: sweeps, H x W: range image, M: objects of the sample, S: samples per shard.
 """
 
