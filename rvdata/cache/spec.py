@@ -27,7 +27,7 @@ from rvdata.contract import (
     SAMPLE_KEYS,
 )
 from rvdata.derive import DERIVED_KEYS
-from rvdata.errors import SchemaError
+from rvdata.errors import ConfigError, SchemaError
 from rvdata.sensors import SensorSpec
 
 
@@ -43,6 +43,11 @@ def cache_metadata(
     """The rvcache.json document (see schemas/SPEC.md)."""
     sensor_d = _sensor_dict(sensor)
     K = int(config.get("num_sweeps", 5))
+    try:  # a cache its own reader would refuse is not written (SPEC.md section 9)
+        check_shape({"K": K, "H": len(sensor_d["elevations_deg"]), "W": int(sensor_d["width"]),
+                     "T": NUM_FUTURE_STEPS}, "rvcache.json")
+    except SchemaError as e:
+        raise ConfigError(f"{e} (num_sweeps and the sensor)") from None
     class_map = config.get("class_map") or {"vehicle": []}
     return {
         "classes": list(class_map),  # box_class c is classes[c - 1] (JSON objects are unordered)

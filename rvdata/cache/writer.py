@@ -46,7 +46,13 @@ from rvdata.cache.layout import (
     marker_name,
     new_attempt,
 )
-from rvdata.cache.limits import ATTEMPT_RE, MAX_OBJECTS, MAX_PART_SAMPLES, MAX_SAMPLES_PER_SHARD
+from rvdata.cache.limits import (
+    ATTEMPT_RE,
+    MAX_BOX_ID_BYTES,
+    MAX_OBJECTS,
+    MAX_PART_SAMPLES,
+    MAX_SAMPLES_PER_SHARD,
+)
 from rvdata.cache.manifest import CALLER_COLUMNS, COLUMN_NAMES, check_row
 from rvdata.contract import FORMAT_NAME, FORMAT_VERSION, check_sample
 from rvdata.derive import (
@@ -186,8 +192,8 @@ class PartWriter:
     ) -> None:
         self.part_id = check_part_id(part_id)
         self.K, self.H, self.W = _shape_from(sensor, spec)
-        if samples_per_shard < 1:
-            raise ConfigError(f"samples_per_shard: expected >= 1, got {samples_per_shard}")
+        if not 1 <= samples_per_shard <= MAX_SAMPLES_PER_SHARD:
+            raise ConfigError(f"samples_per_shard: expected 1..{MAX_SAMPLES_PER_SHARD}, got {samples_per_shard}")
         self.samples_per_shard = int(samples_per_shard)
         self.store = tuple(DEFAULT_STORE if store is None else store)
         unknown = sorted(set(self.store) - set(OPTIONAL_STORED_KEYS))
@@ -245,6 +251,10 @@ class PartWriter:
             self._verify(sample, split_sample(sample), where)
         stored = split_sample(sample, self.store)
         M = len(sample["boxes"])
+        long_ids = [s for s in sample["box_id"] if len(s.encode("utf-8")) > MAX_BOX_ID_BYTES]
+        if M > MAX_OBJECTS or long_ids:  # a reader refuses what exceeds the limits (SPEC.md section 9)
+            raise SchemaError(f"{where}: {M} objects (at most {MAX_OBJECTS}), box ids longer than "
+                              f"{MAX_BOX_ID_BYTES} bytes: {[s[:40] for s in long_ids[:2]]}")
         n = len(self._rows)
         r.update(num_objects=M, part=self.part_id, row=n, part_path=self.group)
         stored["num_objects"] = np.asarray(M, dtype=np.int32)

@@ -63,3 +63,23 @@ def test_damaged_marker_is_collected_with_its_part(backend):  # noqa: F811
     assert sorted(parts) == ["scene-b"]
     assert "elsewhere" in problems["scene-a"]
     assert len(open_cache(url, **(so or {}))) == 5  # readers follow the manifest only
+
+
+def test_writer_refuses_what_a_reader_would_refuse(tmp_path):
+    from rvdata.cache import PartWriter, write_cache_metadata
+    from rvdata.errors import ConfigError
+    from rvdata.sensors import SensorSpec
+    from tests.rvdata.cache_factories import TINY_SENSOR, make_row, make_sample
+
+    url = str(tmp_path / "c")
+    wide = SensorSpec(name="wide", elevations_deg=TINY_SENSOR.elevations_deg, width=100_000)
+    with pytest.raises(ConfigError, match=r"shape\.W = 100000"):
+        write_cache_metadata(url, config={"num_sweeps": 3}, sensor=wide, source="nuscenes", build_id="t")
+    with pytest.raises(ConfigError, match="samples_per_shard"):
+        PartWriter(url, "p", sensor=TINY_SENSOR, samples_per_shard=5000)
+    sample = make_sample(1)
+    sample["box_id"] = sample["box_id"].copy()
+    sample["box_id"][0] = "x" * 1025
+    w = PartWriter(url, "p", sensor=TINY_SENSOR)
+    with pytest.raises(SchemaError, match="longer than 1024 bytes"):
+        w.append(sample, make_row(1))
