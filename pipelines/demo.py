@@ -4,12 +4,13 @@ synthetic nuScenes-format dataset -> cache (parallel build) -> validate -> train
 RV-FuseNet -> evaluate -> pictures, then a summary of where everything is. Re-running it
 reuses what exists (the dataset, committed cache parts, a finished training run).
 
-    python -m pipelines.demo [--out demo_out] [--scenes 3] [--seconds 8] [--steps 300]
+    python -m pipelines.demo [--out demo_out] [--scenes 3] [--seconds 8] [--steps 1500]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -83,7 +84,10 @@ def run_demo(out: Path, *, scenes: int, seconds: float, steps: int, workers: int
     timings["validate_s"] = time.perf_counter() - t
 
     t = _step(f"4/6 rvmodel train (tiny config, incremental fusion, {steps} steps) -> {run_dir}")
-    cfg = TrainConfig.from_toml(CONFIG_DIR / "train-tiny.toml").with_overrides(steps=steps)
+    cfg = TrainConfig.from_toml(CONFIG_DIR / "train-tiny.toml").with_overrides(
+        steps=steps, eval_every=max(1, steps // 4))  # learning_curve.png: 4 held-out points
+    # Train on mini_train only: the headline is measured on mini_val, never trained on.
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, split=("mini_train",)))
     result = train(str(cache_url), run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(),
                    progress=_Bar("train"))
     timings["train_s"] = time.perf_counter() - t
@@ -111,10 +115,34 @@ def run_demo(out: Path, *, scenes: int, seconds: float, steps: int, workers: int
         "ap_0.5": mean["ap"].get("0.5"),
         "loss_first_last": losses,
         "l2_m": mean["l2_m"],
+        "l2_zero_motion_m": mean.get("l2_zero_motion_m"),
+        "l2_vs_zero_motion": mean.get("l2_vs_zero_motion"),
+        "eval_samples": ev.metrics.get("num_samples"),
+        "eval_splits": ev.metrics.get("splits"),
+        "learning_curve": str(run_dir / "learning_curve.png"),
         "timings_s": {k: round(v, 1) for k, v in timings.items()},
     }
     (out / "summary.json").write_text(json.dumps(summary_doc, indent=2, default=str) + "\n")
     return summary_doc
+
+
+def _fmt(v: Any, digits: int = 2) -> str:
+    return "n/a" if v is None else f"{v:.{digits}f}"
+
+
+def _headline(s: dict[str, Any]) -> str:
+    """What the trained model does on the scenes it never saw, beside the zero-motion baseline."""
+    l2, zm, ratio = s["l2_m"], s.get("l2_zero_motion_m") or {}, s.get("l2_vs_zero_motion") or {}
+    where = f"{'/'.join(s.get('eval_splits') or [])}, {s.get('eval_samples')} samples never trained on"
+    lines = [
+        f"\n   headline (held out: {where}):",
+        f"     detection  AP@0.5 = {_fmt(s['ap_0.5'])}, AP@0.7 = {_fmt(s['ap_0.7'])}",
+    ]
+    for h in ("1", "3"):
+        lines.append(f"     forecast   L2 at {h} s = {_fmt(l2.get(h))} m, zero-motion baseline "
+                     f"{_fmt(zm.get(h))} m (ratio {_fmt(ratio.get(h))})")
+    lines.append(f"     training loss {s['loss_first_last']} (mean of the first / last 20 steps)")
+    return "\n".join(lines)
 
 
 def _losses(metrics_csv: Path, n: int = 20) -> tuple[float, float] | None:
@@ -134,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("demo_out"))
     p.add_argument("--scenes", type=int, default=3)
     p.add_argument("--seconds", type=float, default=8.0)
-    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -144,10 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"   {key:<13} {s[key]}")
     for pic in s["pictures"]:
         print(f"   picture       {pic}")
-    print(f"\n   headline: training loss {s['loss_first_last']} (mean of the first / last 20 steps)")
-    print(f"             AP@0.7 = {s['ap_0.7']}, AP@0.5 = {s['ap_0.5']}, L2 (m) at 0/1/3 s = {s['l2_m']}")
-    print("             (a tiny CPU model trained for a few minutes: expect a falling loss, not")
-    print("             detections; pipelines/experiments/fusion_ablation trains for real)")
+    print(f"   learning curve {s['learning_curve']}")
+    print(_headline(s))
     print(f"   timings (s): {s['timings_s']}")
     return 0
 

@@ -71,7 +71,7 @@ class LossConfig:
 
     focal_gamma: float = 2.0
     alpha_0: float = 1.0
-    alpha_t: float = 4.0
+    alpha_t: float = 0.1  # per future step (the paper: "cross-validation"; README: Training recipe)
     beta_along: float = 2.0
     beta_cross: float = 1.0
     gt_scale_m: float = 0.1  # Laplace scale of the ground-truth corner distribution Q

@@ -19,6 +19,18 @@ four corners. KL of two Laplace distributions (mu1, b1) || (mu2, b2):
 The predicted heading is defined up to pi (doubled-angle encoding), so corners are matched
 in the better of the two orders (n, or n + 2 mod 4) per cell and step.
 
+Departures from the paper (each measured: README "Training recipe"; the paper gives no
+alpha / beta values, it sets them "using cross-validation"):
+* Gradients, not values: with ``scale_weight_power`` p > 0 the corner means get the KL's
+  gradient times sigma^p (sigma detached; p = 1 is an L1 gradient, beta-NLL of Seitzer et
+  al. 2022) and sigma gets the plain KL's gradient at detached means. The loss value and the
+  optimum sigma are the paper's; only the 1 / sigma shrinking of the mean's gradient is gone,
+  which otherwise lets a growing sigma absorb the error (the model stalls at zero motion).
+* ``detach_future_origin``: a future step's box is its own motion added to a detached copy of
+  the t = 0 centre and size (rvmodel.targets), so forecasting errors never move detections.
+* The model's scale head reads detached features (rvmodel.model), and the future steps'
+  motion and scales are parameterised in units of ``motion_scale_m`` per step.
+
 The loss is returned as sums and counts (LossTerms) so that data-parallel training can
 normalise by the global counts and get the single-process loss exactly.
 
@@ -101,8 +113,7 @@ def corner_kl(pred_boxes: Tensor, log_sigma: Tensor, gt_boxes: Tensor, along_rad
         s_det = scale.detach()
         mean_part = laplace_kl(gt_c, cfg.gt_scale_m, pred, s_det) * s_det ** cfg.scale_weight_power
         sigma_part = laplace_kl(gt_c, cfg.gt_scale_m, pred.detach(), scale)
-        future = sigma_part + (mean_part - mean_part.detach())  # value: the KL
-        return torch.cat((plain[:, :1], future[:, 1:]), dim=1).mean(dim=2)
+        return (sigma_part + (mean_part - mean_part.detach())).mean(dim=2)  # value: the KL
 
     kl_same, kl_flip = kl_of(gt), kl_of(gt[..., flip, :])
     use_flip = ((kl_flip * beta).sum(-1) < (kl_same * beta).sum(-1))[..., None]  # (N, T+1, 1)

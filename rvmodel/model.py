@@ -18,6 +18,12 @@ Outputs per cell of the current image (see rvmodel.targets for the encoding):
 cls_logits (B, C+1, H, W), box (B, E, H, W) with E = 2 + 4 (T+1), log_sigma (B, 2 (T+1), H, W)
 with channel 2t + a for step t, axis a (0 along-track, 1 cross-track).
 
+Heads (departures from the paper, measured in the README's "Training recipe" table): the box
+head's motion channels of step t are its output times ``motion_scale_m * t`` (metres), so a
+3 s forecast of tens of metres is an output of order one that starts at zero motion; the
+scale head reads detached features and starts at a prior of ``t * motion_scale_m / 2`` m
+(1 m at t = 0), so that learning sigma never steers the backbone.
+
 Notation: B: batch, K: sweeps, C_in = 7 input channels (6 features + valid), H x W: range
 image, D: encoder channels, S: scales.
 """
@@ -231,6 +237,13 @@ class RVFuseNet(nn.Module):
         for t in range(1, steps):
             box_scale[2 + 4 * t: 4 + 4 * t] = cfg.motion_scale_m * t
         self.register_buffer("box_scale", box_scale[None, :, None, None], persistent=False)
+        # Future scales start at a prior of t * motion_scale_m / 2 metres (1 m at t = 0), so
+        # the first steps do not spend themselves growing sigma from 1 m to the errors of a
+        # 3 s forecast; the head learns the log-ratio to that prior.
+        log_prior = torch.zeros(2 * steps)
+        for t in range(1, steps):
+            log_prior[2 * t: 2 * t + 2] = math.log(cfg.motion_scale_m * t / 2)
+        self.register_buffer("log_sigma_prior", log_prior[None, :, None, None], persistent=False)
         self._init_heads()
 
     def _init_heads(self) -> None:
@@ -249,6 +262,15 @@ class RVFuseNet(nn.Module):
         self.box_head.bias = nn.Parameter(box_bias)
         self.sigma_head.bias = nn.Parameter(torch.zeros(2 * steps))
 
+    def _log_sigma(self, y: Tensor) -> Tensor:
+        """Log Laplace scales: t = 0 from the features, t >= 1 from detached features.
+
+        The future scales learn from features trained by the other heads but send no
+        gradient into them: early in training, when a 3 s forecast is tens of metres off, the
+        scale gradient would otherwise steer the backbone (rvmodel.loss, README).
+        """
+        return self.sigma_head(y.detach()) + self.log_sigma_prior.to(y.dtype)
+
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """batch: a collated batch (rvmodel.data.collate) on the model's device."""
         cfg = self.cfg
@@ -264,6 +286,6 @@ class RVFuseNet(nn.Module):
         y = self.backbone(fused)  # (B, c0, H, W)
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)
-            "box": self.box_head(y) * self.box_scale,  # (B, E, H, W)
-            "log_sigma": self.sigma_head(y),  # (B, 2 (T+1), H, W)
+            "box": self.box_head(y) * self.box_scale.to(y.dtype),  # (B, E, H, W)
+            "log_sigma": self._log_sigma(y),  # (B, 2 (T+1), H, W)
         }

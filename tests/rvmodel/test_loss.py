@@ -94,7 +94,7 @@ def test_every_object_counts_once_whatever_its_number_of_cells() -> None:
     assert float(sa) > 0
 
 
-def test_along_track_weighted_twice_and_future_steps_four_times() -> None:
+def test_along_track_weighted_twice_and_future_steps_by_alpha_t() -> None:
     cfg = LossConfig()
     tg, enc = _targets([1], [1.0])  # error purely along-track (x = direction of motion)
     ls = torch.zeros(1, 14, 1, 1)

@@ -90,30 +90,6 @@ def test_width_must_fit_the_scales(tiny: TrainConfig, batch: dict) -> None:
         _model(tiny, "early")(bad)
 
 
-def test_tiny_model_overfits_a_few_samples(tiny: TrainConfig) -> None:
-    torch.manual_seed(0)
-    b = collate([make_sample(i, num_objects=3, max_speed_mps=1.0) for i in range(2)])
-    model = RVFuseNet(tiny.model)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    tg = build_targets(b)
-    losses = []
-    for _ in range(150):
-        out = model(b)
-        loss = rv_loss(out, tg, tiny.loss).total(1.0)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    with torch.no_grad():
-        fg_prob = 1 - torch.softmax(model(b)["cls_logits"], 1)[:, 0]  # (B, H, W)
-    vehicle, background = fg_prob[tg.cls == 1], fg_prob[tg.cls == 0]
-    # AUC: chance that a vehicle cell scores above a background cell (0.5 = chance)
-    auc = float((vehicle[:, None] > background[None, :]).float().mean())
-    print(f"loss {losses[0]:.2f} -> {losses[-1]:.2f}, vehicle-cell AUC {auc:.3f}")
-    assert losses[-1] < losses[0] / 3, (losses[0], losses[-1])
-    assert auc > 0.95, auc
-
-
 @pytest.mark.parametrize("fusion", FUSIONS)
 def test_bf16_autocast_forward_and_backward(tiny: TrainConfig, batch: dict, fusion: str) -> None:
     """The mixed-precision path of training (bf16 on CUDA), exercised with CPU autocast."""
