@@ -33,6 +33,20 @@ def build_parser(prog: str, commands: tuple[str, ...], package: str) -> argparse
     return parser
 
 
+def one_line(e: BaseException) -> str:
+    """The message of ``e`` on one line. An error re-raised from a DataLoader worker carries
+    the worker's traceback ("Caught X in DataLoader worker process N. Original Traceback
+    ..."): its last line is the original "module.X: message"; keep the message."""
+    lines = [ln for ln in str(e).strip().splitlines() if ln.strip()]
+    if not lines:
+        return ""
+    if len(lines) > 1 and "Original Traceback" in lines[1]:
+        last = lines[-1].strip()
+        head, sep, rest = last.partition(": ")
+        return rest if sep and " " not in head else last
+    return lines[0]
+
+
 def run(prog: str, commands: tuple[str, ...], package: str, argv: list[str] | None) -> int:
     parser = build_parser(prog, commands, package)
     args = parser.parse_args(argv)
@@ -50,10 +64,10 @@ def run(prog: str, commands: tuple[str, ...], package: str, argv: list[str] | No
         from pipelines.lease import LeaseHeldError
 
         kind = "cache busy" if isinstance(e, LeaseHeldError) else "config error"
-        print(f"{prog}: {kind}: {e}", file=sys.stderr)
+        print(f"{prog}: {kind}: {one_line(e)}", file=sys.stderr)
         return 2
     except RVDataError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
@@ -61,7 +75,7 @@ def run(prog: str, commands: tuple[str, ...], package: str, argv: list[str] | No
     except Exception as e:
         if args.debug:
             traceback.print_exc()
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        first = one_line(e)
         print(f"{prog}: unexpected error: {type(e).__name__}: {first[:500]} "
               f"(rerun with --debug for the traceback)", file=sys.stderr)
         return 3
