@@ -12,6 +12,7 @@ manifest) with the cache engineer's writer.
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -148,3 +149,10 @@ def write_cache(root: Path | str, parts: dict[str, list[dict]], *,
             infos.append(w.commit())
     write_manifest(url, infos, storage_options=storage_options)
     return url
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1 (for a DDP rendezvous)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import os
-import socket
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from rvdata.errors import ConfigError
 from rvmodel.config import DataConfig, TrainConfig
 from rvmodel.learning_curve import CURVE_NAME, HELDOUT_COLUMNS, held_out_indices
 from rvmodel.train import train
-from tests.rvmodel.samples import make_sample, write_cache
+from tests.rvmodel.samples import free_port, make_sample, write_cache
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "pipelines" / "configs" / "train-tiny.toml"
@@ -149,12 +148,6 @@ def test_cli_eval_every(cache_url: str, tmp_path: Path, capsys: pytest.CaptureFi
     assert "test" in capsys.readouterr().err
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _ddp_worker(rank: int, world: int, port: int, cache_url: str, out: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
@@ -168,7 +161,7 @@ def test_ddp_rank_0_evaluates(cache_url: str, tmp_path: Path) -> None:
     last held-out row is what `rvmodel eval` measures on the final checkpoint."""
     from rvmodel.evaluate import evaluate
 
-    mp.spawn(_ddp_worker, args=(2, _free_port(), cache_url, str(tmp_path / "two")), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, free_port(), cache_url, str(tmp_path / "two")), nprocs=2, join=True)
     two = _rows(tmp_path / "two")
     assert [r["step"] for r in two] == ["1", "2", "3"]
     held = _heldout(two)

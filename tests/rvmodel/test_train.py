@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,7 +21,7 @@ from rvmodel.checkpoint import load_checkpoint, load_model
 from rvmodel.config import TrainConfig
 from rvmodel.data import collate
 from rvmodel.train import train
-from tests.rvmodel.samples import make_sample, write_cache
+from tests.rvmodel.samples import free_port, make_sample, write_cache
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "pipelines" / "configs" / "train-tiny.toml"
@@ -88,12 +87,6 @@ def test_killed_run_resumes_to_the_same_curve(cache_url: str, tmp_path: Path) ->
     assert len(_losses(tmp_path / "straight")) == 12
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _ddp_worker(rank: int, world: int, port: int, cache_url: str, out: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
@@ -104,7 +97,7 @@ def _ddp_worker(rank: int, world: int, port: int, cache_url: str, out: str) -> N
 def test_two_process_ddp_matches_one_process(cache_url: str, tmp_path: Path) -> None:
     torch.set_num_threads(1)
     single = train(cache_url, tmp_path / "one", _cfg(2, batch_size=2))
-    mp.spawn(_ddp_worker, args=(2, _free_port(), cache_url, str(tmp_path / "two")), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, free_port(), cache_url, str(tmp_path / "two")), nprocs=2, join=True)
     two = _losses(tmp_path / "two")
     assert len(two) == 2
     assert two == pytest.approx(list(single.losses), rel=1e-5)
