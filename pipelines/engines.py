@@ -236,6 +236,9 @@ class RayEngine:
                     yield crashed_result(task, f"{type(e).__name__}: {str(e)[:2000]}")
             while len(in_flight) < 2 * self.workers and submit_next():
                 pass
+        if buffer is not None and on_progress is not None:  # what came with the last results
+            for part_id, frames in ray.get(buffer.drain.remote()):
+                on_progress(part_id, frames)
 
     def close(self) -> None:
         if self._owns and self._ray.is_initialized():
@@ -259,7 +262,11 @@ class ProgressBuffer:
 
 def _run_in_ray_worker(fn: TaskFn, task: PartTask, buffer: Any) -> PartResult:
     """The Ray task: install the progress sink of this run, then run the task function."""
-    set_progress_sink(None if buffer is None else (lambda item: buffer.put.remote(item)))
+    import ray
+
+    # Wait for each put: a fire-and-forget put can reach the actor after the task's result
+    # has been collected and the driver's last drain has run, and its progress is lost.
+    set_progress_sink(None if buffer is None else (lambda item: ray.get(buffer.put.remote(item))))
     try:
         return fn(task)
     finally:
