@@ -258,6 +258,7 @@ def write_report(exp: Experiment, metrics: dict[str, dict[str, Any]], warp: dict
             done = exp.runs_dir / f"{f}-s{s}" / "done.json"
             if done.exists():
                 train_wall[f"{f}-s{s}"] = json.loads(done.read_text())
+    width = facts.pop("_width", "?")
     facts_eval = ", ".join(f"{k} {v}" for k, v in facts.pop("_eval").items())
     split_lines = "\n".join(
         f"* `{name}`: {v['samples']} samples, scenes {', '.join(v['scenes'] or [])}; ego speed "
@@ -282,7 +283,7 @@ split `{list(exp.eval_splits)}` scenes `{list(exp.eval_scenes)}` (empty = no fil
 
 Held-out samples: {facts_eval}
 
-Training (each run): {tc.train.steps} steps x batch {tc.data.batch_size}, crop {tc.data.crop_width} of 1024 columns
+Training (each run): {tc.train.steps} steps x batch {tc.data.batch_size}, crop {tc.data.crop_width} of {width} columns
 centred on sensor azimuth {tc.data.crop_center_deg:g} deg (90 = ahead; train and eval), encoder {tc.model.encoder_channels} ch, backbone {list(tc.model.backbone_channels)},
 K = {tc.model.num_sweeps} sweeps. Wall time of the whole script run: {wall_s / 60:.1f} min.
 
@@ -307,7 +308,7 @@ it measures the forecast without the detection threshold or box matching (heldou
 ![Fig. 4](fig4_speed_bins.png)
 
 L2 at 3 s by **ego speed**, with the information lost by warping the held-out samples'
-history (full 1024-column images) in the same bins:
+history (full {width}-column images) in the same bins:
 
 {bins_table(exp, summary, "ego_speed_bins", warp)}
 L2 at 3 s by **actor speed**:

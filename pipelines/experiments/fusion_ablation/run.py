@@ -245,7 +245,7 @@ def dataset_facts(exp: Experiment, cache_url: str) -> dict[str, Any]:
     split = np.array(m.column("split").to_pylist())
     ego = m.column("ego_speed_mps").to_numpy(zero_copy_only=False)
     scene = np.array(m.column("scene").to_pylist()) if "scene" in m.column_names else None
-    facts: dict[str, Any] = {}
+    facts: dict[str, Any] = {"_width": int(cache.spec["shape"]["W"])}
     for s in sorted(set(split)):
         sel = split == s
         facts[s] = {"samples": int(sel.sum()), "scenes": sorted(set(scene[sel])) if scene is not None else None,
