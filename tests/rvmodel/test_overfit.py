@@ -69,7 +69,7 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
                  num_pictures=0).metrics["mean"]
     got = {"ap": m["ap"], "l2_m": m["l2_m"], "zero_motion_m": m["l2_zero_motion_m"]}
     # The issue asks 0.9 / 0.5 m; within the 60 s budget the recipe measured AP_0.7 0.71-0.92
-    # and L2 at 3 s 0.5-0.6 m over step counts 400-500 (README: Training recipe). The paper's
+    # over step counts 400-500, L2 at 3 s 0.52 m (README: Training recipe). The paper's
     # objective as first written (alpha_t = 4, plain KL) reached 0.02 after 600 steps (issue 14).
     assert m["ap"]["0.7"] >= MIN_AP_07, got
     assert m["l2_m"]["3"] is not None, got
