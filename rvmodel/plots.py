@@ -185,8 +185,9 @@ def plot_learning_curve(out_path: str | Path, rows: list[dict[str, str]], *, dpi
     ax_loss, ax_ap, ax_l2 = fig.subplots(1, 3)
     for key, colour in (("loss", "black"), ("cls_loss", "C0"), ("reg_loss", "C1")):
         x, y = _column(rows, key)
-        if len(x):
-            ax_loss.plot(x, np.maximum(y, 1e-12), color=colour, linewidth=0.8, label=key)
+        pos = y > 0  # a batch without objects has no regression term: not a loss of 0 on a log axis
+        if pos.any():
+            ax_loss.plot(x[pos], y[pos], color=colour, linewidth=0.8, label=key)
     ax_loss.set_yscale("log")
     ax_loss.set_title("training loss", fontsize=10)
     for key, colour in (("heldout_ap_0.5", "C2"), ("heldout_ap_0.7", "C3")):
