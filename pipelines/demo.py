@@ -4,7 +4,7 @@ synthetic nuScenes-format dataset -> cache (parallel build) -> validate -> train
 RV-FuseNet -> evaluate -> pictures, then a summary of where everything is. Re-running it
 reuses what exists (the dataset, committed cache parts, a finished training run).
 
-    python -m pipelines.demo [--out demo_out] [--scenes 3] [--seconds 8] [--steps 1000]
+    python -m pipelines.demo [--out demo_out] [--scenes 3] [--seconds 8] [--steps 2000]
 """
 
 from __future__ import annotations
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("demo_out"))
     p.add_argument("--scenes", type=int, default=3)
     p.add_argument("--seconds", type=float, default=8.0)
-    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
