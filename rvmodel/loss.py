@@ -107,9 +107,8 @@ def corner_kl(pred_boxes: Tensor, log_sigma: Tensor, gt_boxes: Tensor, along_rad
     flip = [2, 3, 0, 1]
 
     def kl_of(gt_c: Tensor) -> Tensor:  # (N, T+1, 2) mean over corners
-        plain = laplace_kl(gt_c, cfg.gt_scale_m, pred, scale)  # (N, T+1, 4, 2)
         if cfg.scale_weight_power <= 0:
-            return plain.mean(dim=2)
+            return laplace_kl(gt_c, cfg.gt_scale_m, pred, scale).mean(dim=2)  # (N, T+1, 4, 2) -> (N, T+1, 2)
         s_det = scale.detach()
         mean_part = laplace_kl(gt_c, cfg.gt_scale_m, pred, s_det) * s_det ** cfg.scale_weight_power
         sigma_part = laplace_kl(gt_c, cfg.gt_scale_m, pred.detach(), scale)
