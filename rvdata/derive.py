@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rvdata import derive_kernels as _kernels
 from rvdata.contract import BY_NAME, CHANNEL_ARRAYS, SAMPLE_KEY_NAMES, SAMPLE_KEYS
 
 # Every list below is read off the catalog (rvdata/contract.py).
@@ -54,6 +55,9 @@ _ZERO = np.float32(0.0)
 _PI = np.float32(np.pi)
 _TWO_PI = np.float32(2.0) * _PI
 _scratch = threading.local()
+# The compiled loops of rvdata/derive_kernels.py (same operations, same order, same bits);
+# False: the numpy passes below (the reference; tests compare both).
+USE_KERNELS = _kernels.AVAILABLE
 
 
 def spherical_to_xyz(
@@ -78,6 +82,7 @@ def _workspace(K: int, P: int) -> dict[str, NDArray[Any]]:
             "sin_az": np.empty((K, P), _F32),
             "neg_sin": np.empty((K, P), _F32),
             "trig": np.empty((K, P), _F32),
+            "sin_el": np.empty((K, P), _F32),
             "vf": np.empty((K, P), _F32),
             "p": np.empty((3, P), _F32),
             "moved": np.empty((3, P), _F32),
@@ -184,17 +189,35 @@ def _derive_into(
     P = H * W
     valid_flat = valid.reshape(K, P)
     vf = ws["vf"]
-    np.copyto(vf, valid_flat)  # (K, P) 1.0 / 0.0
     poses = np.asarray(stored["current_SE3_sensor"], dtype=np.float64)  # (K, 4, 4)
     r = features[:, 0].reshape(K, P)
     az = features[:, 1].reshape(K, P)
     el = features[:, 5].reshape(K, P)
+    fast = USE_KERNELS and _kernels.AVAILABLE
 
     # Points of every cell (zeros for empty cells: their stored channels are 0).
     xyz, cos_az, sin_az, trig = ws["xyz"], ws["cos_az"], ws["sin_az"], ws["trig"]
     np.cos(az, out=cos_az)
     np.sin(az, out=sin_az)
+    if fast:  # the same products, in one compiled pass
+        np.cos(el, out=trig)
+        np.sin(el, out=ws["sin_el"])
+        _kernels.points_pass(r.reshape(-1), trig.reshape(-1), ws["sin_el"].reshape(-1), cos_az.reshape(-1),
+                             sin_az.reshape(-1), valid_flat.reshape(-1), xyz[0].reshape(-1),
+                             xyz[1].reshape(-1), xyz[2].reshape(-1), vf.reshape(-1))
+    else:
+        _numpy_points(r, el, cos_az, sin_az, valid_flat, xyz, vf, ws)
+    _derive_rest(stored, features, valid, warp_offset, current_offset, ws, poses, fast,
+                 current=current, offsets=offsets)
+
+
+def _numpy_points(r: NDArray[np.float32], el: NDArray[np.float32], cos_az: NDArray[np.float32],
+                  sin_az: NDArray[np.float32], valid_flat: NDArray[np.bool_], xyz: NDArray[np.float32],
+                  vf: NDArray[np.float32], ws: dict[str, NDArray[Any]]) -> None:
+    """The reference passes: points of every cell and the valid mask as 1.0 / 0.0."""
+    np.copyto(vf, valid_flat)  # (K, P) 1.0 / 0.0
     np.negative(sin_az, out=ws["neg_sin"])
+    trig = ws["trig"]
     np.cos(el, out=trig)
     np.multiply(r, trig, out=trig)  # rxy = r cos(el)
     np.multiply(trig, cos_az, out=xyz[0])
@@ -202,8 +225,31 @@ def _derive_into(
     np.sin(el, out=trig)
     np.multiply(r, trig, out=xyz[2])
 
+
+def _derive_rest(
+    stored: dict[str, Any],
+    features: NDArray[np.float32],
+    valid: NDArray[np.bool_],
+    warp_offset: NDArray[np.float32],
+    current_offset: NDArray[np.float32],
+    ws: dict[str, NDArray[Any]],
+    poses: NDArray[np.float64],
+    fast: bool,
+    *,
+    current: bool,
+    offsets: bool,
+) -> None:
+    """The current-view channels and the offsets, from the points in ``ws``."""
+    K, _, H, W = features.shape
+    P = H * W
+    xyz, cos_az, sin_az, vf = ws["xyz"], ws["cos_az"], ws["sin_az"], ws["vf"]
     p, tmp, tmp2 = ws["p"], ws["tmp"], ws["tmp2"]
-    for k in range(K if current else 0):
+    for k in range(K if current and fast else 0):
+        fk = features[k].reshape(6, P)
+        _kernels.current_pass(poses[k].astype(_F32), xyz[0, k], xyz[1, k], xyz[2, k], vf[k], fk[3], p[0], p[1])
+        np.arctan2(p[1], p[0], out=tmp)
+        _kernels.azimuth_fix(tmp, vf[k], fk[4])
+    for k in range(K if current and not fast else 0):
         _affine(poses[k].astype(_F32), xyz[0, k], xyz[1, k], xyz[2, k], p, tmp)  # (3, P) in current
         fk = features[k].reshape(6, P)
         np.multiply(p[0], p[0], out=tmp)
@@ -234,6 +280,11 @@ def _derive_into(
         ):
             if into_current and d == k + 1 and np.array_equal(index, warp_index[k]):
                 dst[...] = warp_offset[k]  # sweep K-2: the same pair, maps and matrix as its warp
+                continue
+            if fast:
+                _kernels.offset_pass((inv[d] @ poses[k]).astype(_F32), xyz[0, k], xyz[1, k], xyz[2, k],
+                                     xyz[0, d], xyz[1, d], xyz[2, d], cos_az[d], sin_az[d], vf[d],
+                                     index, dst.reshape(3, P), moved)
                 continue
             np.copyto(index_p, index)  # take() converts int32 indices on every call otherwise
             for c in range(3):  # gather the source points; -1 wraps to cell P-1, masked below
