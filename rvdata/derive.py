@@ -36,6 +36,7 @@ Notation: K: sweeps, H x W: range image, P = H * W.
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -71,19 +72,15 @@ def spherical_to_xyz(
     return np.stack([rxy * np.cos(th), rxy * np.sin(th), r * np.sin(ph)], axis=-1)
 
 
-def _workspace(K: int, P: int) -> dict[str, NDArray[Any]]:
+def _workspace(K: int, P: int) -> dict[str, Any]:
     """Per-thread scratch arrays for one (K, P), reused across calls."""
     cache = getattr(_scratch, "arrays", None)
     if cache is None or cache["key"] != (K, P):
         cache = {
             "key": (K, P),
-            "xyz": np.empty((3, K, P), _F32),
-            "cos_az": np.empty((K, P), _F32),
-            "sin_az": np.empty((K, P), _F32),
-            "neg_sin": np.empty((K, P), _F32),
-            "trig": np.empty((K, P), _F32),
-            "sin_el": np.empty((K, P), _F32),
-            "vf": np.empty((K, P), _F32),
+            "points": [new_points(P) for _ in range(K)],
+            "trig": np.empty(P, _F32),
+            "sin_el": np.empty(P, _F32),
             "p": np.empty((3, P), _F32),
             "moved": np.empty((3, P), _F32),
             "tmp": np.empty(P, _F32),
@@ -94,6 +91,51 @@ def _workspace(K: int, P: int) -> dict[str, NDArray[Any]]:
         }
         _scratch.arrays = cache
     return cache
+
+
+def new_points(P: int) -> dict[str, NDArray[np.float32]]:
+    """Arrays for one sweep's points (see ``sweep_points``)."""
+    return {"xyz": np.empty((3, P), _F32), **{n: np.empty(P, _F32) for n in ("cos_az", "sin_az", "neg_sin", "vf")}}
+
+
+@dataclass
+class SweepMemo:
+    """What derivation computes from one sweep alone, kept by a caller that serves the same
+    sweep to several samples (the cache reader's sweep cache, rvdata/cache/sweep_cache.py).
+
+    ``points``: ``sweep_points`` of the sweep (None until computed); ``warps``: the
+    warp_offset into this sweep from its previous sweep, by the float32 bytes of the
+    transform (each frame computes that transform from its own poses: equal bytes, equal
+    offsets). Both are elementwise functions of the sweep's stored arrays (and of that
+    transform), so a reused value is bit for bit the value derivation would compute.
+    """
+
+    points: dict[str, NDArray[np.float32]] | None = None
+    warps: dict[bytes, NDArray[np.float32]] = field(default_factory=dict)
+
+
+def sweep_points(r: NDArray[np.float32], az: NDArray[np.float32], el: NDArray[np.float32],
+                 valid: NDArray[np.bool_], pts: dict[str, NDArray[np.float32]],
+                 ws: dict[str, Any]) -> dict[str, NDArray[np.float32]]:
+    """One sweep's cell points (zeros for empty cells: their stored channels are 0), cos and
+    sin of the stored azimuths, -sin, and the valid mask as 1.0 / 0.0, into ``pts``. (P,) in."""
+    xyz, cos_az, sin_az = pts["xyz"], pts["cos_az"], pts["sin_az"]
+    trig = ws["trig"]
+    np.cos(az, out=cos_az)
+    np.sin(az, out=sin_az)
+    np.negative(sin_az, out=pts["neg_sin"])
+    np.cos(el, out=trig)
+    if USE_KERNELS and _kernels.AVAILABLE:  # the same products, in one compiled pass
+        np.sin(el, out=ws["sin_el"])
+        _kernels.points_pass(r, trig, ws["sin_el"], cos_az, sin_az, valid, xyz[0], xyz[1], xyz[2], pts["vf"])
+        return pts
+    np.copyto(pts["vf"], valid)  # 1.0 / 0.0
+    np.multiply(r, trig, out=trig)  # rxy = r cos(el)
+    np.multiply(trig, cos_az, out=xyz[0])
+    np.multiply(trig, sin_az, out=xyz[1])
+    np.sin(el, out=trig)
+    np.multiply(r, trig, out=xyz[2])
+    return pts
 
 
 def _affine(
@@ -132,7 +174,8 @@ OPTIONAL_STORED_KEYS = (*CURRENT_KEYS, *OFFSET_KEYS)
 FEATURE_SLOTS_ALL = {a.name: a.channel for a in CHANNEL_ARRAYS}
 
 
-def derive_sample(stored: dict[str, Any], *, out: dict[str, NDArray[Any]] | None = None) -> dict[str, Any]:
+def derive_sample(stored: dict[str, Any], *, out: dict[str, NDArray[Any]] | None = None,
+                  memos: list[SweepMemo | None] | None = None) -> dict[str, Any]:
     """Stored arrays -> the full contract dict (new dict; stored arrays are reused, not copied).
 
     ``stored`` holds STORED_KEYS, and optionally any of OPTIONAL_STORED_KEYS (then taken
@@ -141,6 +184,8 @@ def derive_sample(stored: dict[str, Any], *, out: dict[str, NDArray[Any]] | None
     ``current_offset`` arrays (C-contiguous, contract dtypes and shapes, e.g. from
     ``allocate_derived``); they are fully overwritten. An optional stored array that is
     already the ``out`` array (or a view of it) is not copied.
+    ``memos`` optionally holds one SweepMemo (or None) per sweep k: per-sweep values
+    computed for an earlier sample that used the same sweep (and are filled for later ones).
     """
     rng = stored["range_m"]
     K, H, W = rng.shape
@@ -160,7 +205,7 @@ def derive_sample(stored: dict[str, Any], *, out: dict[str, NDArray[Any]] | None
             _put(stored[name], o[name])
     if not (have_current and have_offsets):
         _derive_into(stored, features, valid, o["warp_offset"], o["current_offset"], ws,
-                     current=not have_current, offsets=not have_offsets)
+                     current=not have_current, offsets=not have_offsets, memos=memos)
     result = {name: stored[name] for name in STORED_KEYS if name not in SPHERICAL_KEYS}
     result.update(
         features=features, valid=valid, warp_offset=o["warp_offset"],
@@ -180,130 +225,115 @@ def _derive_into(
     valid: NDArray[np.bool_],  # (K, H, W), filled
     warp_offset: NDArray[np.float32],  # (K-1, 3, H, W)
     current_offset: NDArray[np.float32],  # (K-1, 3, H, W)
-    ws: dict[str, NDArray[Any]],
+    ws: dict[str, Any],
     *,
     current: bool,
     offsets: bool,
+    memos: list[SweepMemo | None] | None = None,
 ) -> None:
     K, _, H, W = features.shape
     P = H * W
     valid_flat = valid.reshape(K, P)
-    vf = ws["vf"]
     poses = np.asarray(stored["current_SE3_sensor"], dtype=np.float64)  # (K, 4, 4)
     r = features[:, 0].reshape(K, P)
     az = features[:, 1].reshape(K, P)
     el = features[:, 5].reshape(K, P)
+    pts = []
+    for k in range(K):
+        memo = memos[k] if memos is not None else None
+        if memo is not None and memo.points is not None:
+            pts.append(memo.points)
+            continue
+        pk = sweep_points(r[k], az[k], el[k], valid_flat[k], new_points(P) if memo else ws["points"][k], ws)
+        if memo is not None:
+            memo.points = pk
+        pts.append(pk)
     fast = USE_KERNELS and _kernels.AVAILABLE
-
-    # Points of every cell (zeros for empty cells: their stored channels are 0).
-    xyz, cos_az, sin_az, trig = ws["xyz"], ws["cos_az"], ws["sin_az"], ws["trig"]
-    np.cos(az, out=cos_az)
-    np.sin(az, out=sin_az)
-    if fast:  # the same products, in one compiled pass
-        np.cos(el, out=trig)
-        np.sin(el, out=ws["sin_el"])
-        _kernels.points_pass(r.reshape(-1), trig.reshape(-1), ws["sin_el"].reshape(-1), cos_az.reshape(-1),
-                             sin_az.reshape(-1), valid_flat.reshape(-1), xyz[0].reshape(-1),
-                             xyz[1].reshape(-1), xyz[2].reshape(-1), vf.reshape(-1))
-    else:
-        _numpy_points(r, el, cos_az, sin_az, valid_flat, xyz, vf, ws)
-    _derive_rest(stored, features, valid, warp_offset, current_offset, ws, poses, fast,
-                 current=current, offsets=offsets)
-
-
-def _numpy_points(r: NDArray[np.float32], el: NDArray[np.float32], cos_az: NDArray[np.float32],
-                  sin_az: NDArray[np.float32], valid_flat: NDArray[np.bool_], xyz: NDArray[np.float32],
-                  vf: NDArray[np.float32], ws: dict[str, NDArray[Any]]) -> None:
-    """The reference passes: points of every cell and the valid mask as 1.0 / 0.0."""
-    np.copyto(vf, valid_flat)  # (K, P) 1.0 / 0.0
-    np.negative(sin_az, out=ws["neg_sin"])
-    trig = ws["trig"]
-    np.cos(el, out=trig)
-    np.multiply(r, trig, out=trig)  # rxy = r cos(el)
-    np.multiply(trig, cos_az, out=xyz[0])
-    np.multiply(trig, sin_az, out=xyz[1])
-    np.sin(el, out=trig)
-    np.multiply(r, trig, out=xyz[2])
-
-
-def _derive_rest(
-    stored: dict[str, Any],
-    features: NDArray[np.float32],
-    valid: NDArray[np.bool_],
-    warp_offset: NDArray[np.float32],
-    current_offset: NDArray[np.float32],
-    ws: dict[str, NDArray[Any]],
-    poses: NDArray[np.float64],
-    fast: bool,
-    *,
-    current: bool,
-    offsets: bool,
-) -> None:
-    """The current-view channels and the offsets, from the points in ``ws``."""
-    K, _, H, W = features.shape
-    P = H * W
-    xyz, cos_az, sin_az, vf = ws["xyz"], ws["cos_az"], ws["sin_az"], ws["vf"]
-    p, tmp, tmp2 = ws["p"], ws["tmp"], ws["tmp2"]
-    for k in range(K if current and fast else 0):
+    p, tmp = ws["p"], ws["tmp"]
+    for k in range(K if current else 0):
         fk = features[k].reshape(6, P)
-        _kernels.current_pass(poses[k].astype(_F32), xyz[0, k], xyz[1, k], xyz[2, k], vf[k], fk[3], p[0], p[1])
-        np.arctan2(p[1], p[0], out=tmp)
-        _kernels.azimuth_fix(tmp, vf[k], fk[4])
-    for k in range(K if current and not fast else 0):
-        _affine(poses[k].astype(_F32), xyz[0, k], xyz[1, k], xyz[2, k], p, tmp)  # (3, P) in current
-        fk = features[k].reshape(6, P)
-        np.multiply(p[0], p[0], out=tmp)
-        np.multiply(p[1], p[1], out=tmp2)
-        tmp += tmp2
-        np.multiply(p[2], p[2], out=tmp2)
-        tmp += tmp2
-        np.sqrt(tmp, out=tmp)
-        np.multiply(tmp, vf[k], out=fk[3])
-        fk[3] += _ZERO
-        np.arctan2(p[1], p[0], out=tmp)
-        # atan2 gives (-pi, pi]; the convention is [-pi, pi): pi - 2 pi = -pi exactly in float32
-        np.greater_equal(tmp, _PI, out=ws["mask"])
-        np.multiply(ws["mask"], _TWO_PI, out=tmp2)
-        tmp -= tmp2
-        np.multiply(tmp, vf[k], out=fk[4])
-        fk[4] += _ZERO
-
+        xyz, vf = pts[k]["xyz"], pts[k]["vf"]
+        if fast:
+            _kernels.current_pass(poses[k].astype(_F32), xyz[0], xyz[1], xyz[2], vf, fk[3], p[0], p[1])
+            np.arctan2(p[1], p[0], out=tmp)
+            _kernels.azimuth_fix(tmp, vf, fk[4])
+        else:
+            _numpy_current(poses[k].astype(_F32), xyz, vf, fk[3], fk[4], ws)
+    if not offsets:
+        return
     warp_index = stored["warp_index"].reshape(K - 1, P)
     current_index = stored["current_index"].reshape(K - 1, P)
     inv = np.linalg.inv(poses)
-    src_xyz, mask, mf, index_p = p, ws["mask"], ws["mf"], ws["index"]
+    for k in range(K - 1):
+        m = (inv[k + 1] @ poses[k]).astype(_F32)
+        memo = memos[k + 1] if memos is not None else None
+        key = m.tobytes()
+        dst = warp_offset[k]
+        if memo is not None and key in memo.warps:
+            dst[...] = memo.warps[key]
+        else:
+            _offset(pts[k], pts[k + 1], m, warp_index[k], dst.reshape(3, P), ws, fast)
+            if memo is not None:
+                memo.warps[key] = dst.copy()
+    for k in range(K - 1):
+        if k == K - 2 and np.array_equal(current_index[k], warp_index[k]):
+            current_offset[k] = warp_offset[k]  # sweep K-2: the same pair, maps and matrix as its warp
+            continue
+        _offset(pts[k], pts[K - 1], (inv[K - 1] @ poses[k]).astype(_F32), current_index[k],
+                current_offset[k].reshape(3, P), ws, fast)
+
+
+def _numpy_current(m: NDArray[np.float32], xyz: NDArray[np.float32], vf: NDArray[np.float32],
+                   out_range: NDArray[np.float32], out_az: NDArray[np.float32], ws: dict[str, Any]) -> None:
+    """The reference passes of range_current_m / azimuth_current_rad of one sweep."""
+    p, tmp, tmp2 = ws["p"], ws["tmp"], ws["tmp2"]
+    _affine(m, xyz[0], xyz[1], xyz[2], p, tmp)  # (3, P) in current
+    np.multiply(p[0], p[0], out=tmp)
+    np.multiply(p[1], p[1], out=tmp2)
+    tmp += tmp2
+    np.multiply(p[2], p[2], out=tmp2)
+    tmp += tmp2
+    np.sqrt(tmp, out=tmp)
+    np.multiply(tmp, vf, out=out_range)
+    out_range += _ZERO
+    np.arctan2(p[1], p[0], out=tmp)
+    # atan2 gives (-pi, pi]; the convention is [-pi, pi): pi - 2 pi = -pi exactly in float32
+    np.greater_equal(tmp, _PI, out=ws["mask"])
+    np.multiply(ws["mask"], _TWO_PI, out=tmp2)
+    tmp -= tmp2
+    np.multiply(tmp, vf, out=out_az)
+    out_az += _ZERO
+
+
+def _offset(src: dict[str, NDArray[np.float32]], dst_pts: dict[str, NDArray[np.float32]],
+            m: NDArray[np.float32], index: NDArray[np.int32], dst: NDArray[np.float32],
+            ws: dict[str, Any], fast: bool) -> None:
+    """dst (3, P) = R_z(-theta_i) (m @ src[index[i]] - dst_pts[i]) * mask + 0 (SPEC.md section 5)."""
+    xyz_s, xyz_d = src["xyz"], dst_pts["xyz"]
+    cos_d, sin_d, vf_d = dst_pts["cos_az"], dst_pts["sin_az"], dst_pts["vf"]
     moved = ws["moved"]
-    for k in range(K - 1 if offsets else 0):
-        for index, d, dst, into_current in (
-            (warp_index[k], k + 1, warp_offset[k], False),
-            (current_index[k], K - 1, current_offset[k], True),
-        ):
-            if into_current and d == k + 1 and np.array_equal(index, warp_index[k]):
-                dst[...] = warp_offset[k]  # sweep K-2: the same pair, maps and matrix as its warp
-                continue
-            if fast:
-                _kernels.offset_pass((inv[d] @ poses[k]).astype(_F32), xyz[0, k], xyz[1, k], xyz[2, k],
-                                     xyz[0, d], xyz[1, d], xyz[2, d], cos_az[d], sin_az[d], vf[d],
-                                     index, dst.reshape(3, P), moved)
-                continue
-            np.copyto(index_p, index)  # take() converts int32 indices on every call otherwise
-            for c in range(3):  # gather the source points; -1 wraps to cell P-1, masked below
-                np.take(xyz[c, k], index_p, out=src_xyz[c], mode="wrap")
-            _affine((inv[d] @ poses[k]).astype(_F32), src_xyz[0], src_xyz[1], src_xyz[2], moved, tmp)
-            moved -= xyz[:, d]  # (3, P) p - q
-            np.greater_equal(index, 0, out=mask)
-            np.multiply(mask, vf[d], out=mf)
-            dst_flat = dst.reshape(3, P)
-            np.multiply(cos_az[d], moved[0], out=tmp)
-            np.multiply(sin_az[d], moved[1], out=tmp2)
-            tmp += tmp2
-            np.multiply(tmp, mf, out=dst_flat[0])  # radial
-            np.multiply(ws["neg_sin"][d], moved[0], out=tmp)
-            np.multiply(cos_az[d], moved[1], out=tmp2)
-            tmp += tmp2
-            np.multiply(tmp, mf, out=dst_flat[1])  # tangential
-            np.multiply(moved[2], mf, out=dst_flat[2])  # vertical
-            dst_flat += _ZERO
+    if fast:
+        _kernels.offset_pass(m, xyz_s[0], xyz_s[1], xyz_s[2], xyz_d[0], xyz_d[1], xyz_d[2],
+                             cos_d, sin_d, vf_d, index, dst, moved)
+        return
+    src_xyz, mask, mf, index_p, tmp, tmp2 = ws["p"], ws["mask"], ws["mf"], ws["index"], ws["tmp"], ws["tmp2"]
+    np.copyto(index_p, index)  # take() converts int32 indices on every call otherwise
+    for c in range(3):  # gather the source points; -1 wraps to cell P-1, masked below
+        np.take(xyz_s[c], index_p, out=src_xyz[c], mode="wrap")
+    _affine(m, src_xyz[0], src_xyz[1], src_xyz[2], moved, tmp)
+    moved -= xyz_d  # (3, P) p - q
+    np.greater_equal(index, 0, out=mask)
+    np.multiply(mask, vf_d, out=mf)
+    np.multiply(cos_d, moved[0], out=tmp)
+    np.multiply(sin_d, moved[1], out=tmp2)
+    tmp += tmp2
+    np.multiply(tmp, mf, out=dst[0])  # radial
+    np.multiply(dst_pts["neg_sin"], moved[0], out=tmp)
+    np.multiply(cos_d, moved[1], out=tmp2)
+    tmp += tmp2
+    np.multiply(tmp, mf, out=dst[1])  # tangential
+    np.multiply(moved[2], mf, out=dst[2])  # vertical
+    dst += _ZERO
 
 
 def split_sample(sample: dict[str, Any], optional: tuple[str, ...] = ()) -> dict[str, Any]:
