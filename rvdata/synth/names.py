@@ -19,6 +19,7 @@ MINI_SCENES = (
     "scene-0061", "scene-0103", "scene-0553", "scene-0655", "scene-0757",
     "scene-0796", "scene-0916", "scene-1077", "scene-1094", "scene-1100",
 )
+MINI_VAL_SCENES = ("scene-0103", "scene-0916")  # nuscenes-devkit's splits.mini_val
 
 CATEGORIES = (
     ("animal", "All animals, e.g. cats, rats, dogs, deer, birds."),

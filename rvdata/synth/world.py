@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from rvdata.synth import roads
 from rvdata.synth.config import SynthConfig
 from rvdata.synth.motion import DriverPlan, drive
+from rvdata.synth.names import MINI_SCENES, MINI_VAL_SCENES
 from rvdata.synth.roads import Route
 
 # Ego: a Renault Zoe as in nuScenes; the ego origin is the rear axle on the ground.
@@ -325,6 +326,25 @@ def _circles(xy: NDArray[np.float64], yaw: NDArray[np.float64], length: float, w
     return centres, radius
 
 
+def ego_profile(scene_index: int) -> str:
+    """The ego's speed profile of scene ``scene_index``, stratified over the v1.0-mini split.
+
+    The profiles cycle over the mini_train positions of MINI_SCENES (start, cruise, turn,
+    stop_and_go, ...) and, separately, over its mini_val positions from cruise on (cruise,
+    turn), so every mini_val scene drives a profile that mini_train holds too once a dataset
+    has 5 scenes or more: the held-out scene is a scene of the training distribution, as the
+    real mini_val is. Cycling by index alone made the one mini_val scene of a 5-scene dataset
+    the only 20 m/s cruise, a speed training never saw. The first two scenes (start, cruise)
+    are the same under both rules. Beyond the ten mini positions the profiles cycle by index.
+    """
+    n = len(EGO_PROFILES)
+    if scene_index >= len(MINI_SCENES):
+        return EGO_PROFILES[scene_index % n]
+    held_out = MINI_SCENES[scene_index] in MINI_VAL_SCENES
+    earlier = sum(1 for name in MINI_SCENES[:scene_index] if (name in MINI_VAL_SCENES) == held_out)
+    return EGO_PROFILES[(earlier + int(held_out)) % n]
+
+
 def build_world(scene_index: int, cfg: SynthConfig, *, with_structures: bool = True) -> World:
     """Everything that moves or stands in scene `scene_index`, on a 50 ms time grid.
 
@@ -333,7 +353,7 @@ def build_world(scene_index: int, cfg: SynthConfig, *, with_structures: bool = T
     """
     seed = cfg.seed
     rng = np.random.default_rng([seed, scene_index, 1])
-    profile = EGO_PROFILES[scene_index % len(EGO_PROFILES)]
+    profile = ego_profile(scene_index)
     block = cfg.block_size_m
     origin = block * rng.integers(3, 15, size=2).astype(np.float64)
     ego_route, ego_plan, k0, offset0 = _ego_drive(profile, cfg, rng, origin)

@@ -154,7 +154,7 @@ def test_boxes_sit_on_the_ground_where_points_are(tiny_nuscenes_devkit) -> None:
 
 def test_multisweep_aggregates_registered_sweeps(tiny_nuscenes_devkit) -> None:
     nusc = tiny_nuscenes_devkit
-    scene = next(s for s in nusc.scene if s["name"] == "scene-0103")  # the fast (cruise) scene
+    scene = next(s for s in nusc.scene if s["description"].endswith("profile cruise"))  # the fast scene
     sample = nusc.get("sample", scene["last_sample_token"])
     pc, times = LidarPointCloud.from_file_multisweep(nusc, sample, "LIDAR_TOP", "LIDAR_TOP", nsweeps=5)
     sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
@@ -377,3 +377,16 @@ def test_trainval_names_read_from_devkit_source_match_its_lists() -> None:
 
     names = scene_names("v1.0-trainval", 850)
     assert names == sorted(splits.train + splits.val)
+
+
+def test_mini_val_scenes_drive_profiles_that_mini_train_holds() -> None:
+    from rvdata.synth.names import MINI_SCENES, MINI_VAL_SCENES, _devkit_split
+    from rvdata.synth.world import EGO_PROFILES, ego_profile
+
+    assert set(_devkit_split("mini_val")) == set(MINI_VAL_SCENES)
+    for count in (5, 8, 10):
+        names = MINI_SCENES[:count]
+        train = {ego_profile(i) for i, n in enumerate(names) if n not in MINI_VAL_SCENES}
+        val = {ego_profile(i) for i, n in enumerate(names) if n in MINI_VAL_SCENES}
+        assert val and val <= train, (count, val, train)
+    assert {ego_profile(i) for i in range(5)} == set(EGO_PROFILES)  # 5 scenes hold every profile
