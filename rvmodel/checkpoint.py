@@ -55,12 +55,16 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 
 def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[RVFuseNet, TrainConfig]:
-    """The trained model (eval mode) and its config from a checkpoint or run directory."""
+    """The trained model (eval mode) and its config from a checkpoint or run directory.
+
+    A run trained with ``train.ema_decay > 0`` loads its averaged weights (``state["ema"]``):
+    those are the model the run is evaluated and exported with.
+    """
     p = Path(path)
     if p.is_dir():
         p = p / CHECKPOINT_NAME
     state = load_checkpoint(p, map_location)
     cfg = TrainConfig.from_dict(state["config"], source=str(p))
     model = RVFuseNet(cfg.model)
-    model.load_state_dict(state["model"])
+    model.load_state_dict(state["ema"] if "ema" in state else state["model"])
     return model.eval(), cfg

@@ -158,6 +158,10 @@ class OptimConfig:
     paper_decay_every: int = 250
     weight_decay: float = 0.0
     grad_clip: float = 10.0  # max global grad norm; 0 disables
+    # Polyak averaging: evaluation and export use an exponential moving average of the
+    # weights with this decay (0: the last weights). Warm-up: the decay used at step n is
+    # min(ema_decay, (1 + n) / (10 + n)), so early averages do not remember the initial weights.
+    ema_decay: float = 0.0
     seed: int = 0
     log_every: int = 1
     checkpoint_every: int = 100
@@ -181,6 +185,8 @@ class OptimConfig:
                   log_every=self.log_every, checkpoint_every=self.checkpoint_every)
         if self.weight_decay < 0 or self.grad_clip < 0:
             raise ConfigError("train.weight_decay and train.grad_clip must be >= 0")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError(f"train.ema_decay: expected in [0, 1), got {self.ema_decay!r}")
 
     @property
     def decay_every(self) -> int:

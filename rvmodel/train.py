@@ -24,6 +24,7 @@ counts, so the loss and gradients equal those of one process on the global batch
 
 from __future__ import annotations
 
+import copy
 import csv
 import logging
 import os
@@ -143,6 +144,7 @@ def _train(cache_url: str, run: Path, ckpt_path: Path, metrics_path: Path, cfg: 
         ddp = nn.parallel.DistributedDataParallel(
             model, device_ids=[env.device.index] if env.device.type == "cuda" else None)
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr_start, weight_decay=tc.weight_decay)
+    ema = EMA(model, tc.ema_decay) if tc.ema_decay > 0 else None
 
     step = 0
     if resume and ckpt_path.exists():
@@ -154,6 +156,10 @@ def _train(cache_url: str, run: Path, ckpt_path: Path, metrics_path: Path, cfg: 
         opt.load_state_dict(state["optimizer"])
         loader.load_state_dict(state["data"])
         step = int(state["step"])
+        if ema is not None:
+            if "ema" not in state:
+                raise ConfigError(f"{ckpt_path}: has no averaged weights (\"ema\") to resume")
+            ema.model.load_state_dict(state["ema"])
         log.info("train: resumed %s at step %d (epoch %d, batch %d)", run, step,
                  loader.epoch, loader.batch)
     elif resume:
@@ -168,6 +174,7 @@ def _train(cache_url: str, run: Path, ckpt_path: Path, metrics_path: Path, cfg: 
             save_checkpoint(ckpt_path, {
                 "step": step, "model": model.state_dict(), "optimizer": opt.state_dict(),
                 "data": loader.state_dict(), "config": cfg.to_dict(),
+                **({"ema": ema.model.state_dict()} if ema is not None else {}),
             })
         if env.world_size > 1:
             dist.barrier()
@@ -201,6 +208,8 @@ def _train(cache_url: str, run: Path, ckpt_path: Path, metrics_path: Path, cfg: 
             if tc.grad_clip > 0:
                 nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
             opt.step()
+            if ema is not None:
+                ema.update(model, step)
             step += 1
             parts = env.all_sum(torch.stack((loss, cls_part, reg_part)).detach().float())
             row = {"step": step, "epoch": loader.epoch, "loss": float(parts[0]),
@@ -210,7 +219,7 @@ def _train(cache_url: str, run: Path, ckpt_path: Path, metrics_path: Path, cfg: 
             evaluated = heldout is not None and heldout.due(step)
             if heldout is not None and evaluated:  # held-out evaluation (rvmodel.learning_curve)
                 if env.rank == 0:
-                    row.update(heldout(model, step))  # type: ignore[arg-type]
+                    row.update(heldout(ema.model if ema is not None else model, step))  # type: ignore[arg-type]
                     ddp.train()
                 if env.world_size > 1:
                     dist.barrier()
@@ -227,6 +236,27 @@ def _train(cache_url: str, run: Path, ckpt_path: Path, metrics_path: Path, cfg: 
         if metrics_file is not None:
             metrics_file.close()
     return TrainResult(run, step, tuple(losses))
+
+
+class EMA:
+    """Exponential moving average of a model's weights (Polyak averaging, ``train.ema_decay``).
+
+    After optimizer step n (0-based) every float parameter and buffer becomes
+    ``avg + (1 - d) (w - avg)`` with ``d = min(decay, (1 + n) / (10 + n))``.
+    """
+
+    def __init__(self, model: nn.Module, decay: float) -> None:
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module, step: int) -> None:
+        d = min(self.decay, (1 + step) / (10 + step))
+        avg = [t for t in self.model.state_dict().values() if t.is_floating_point()]
+        now = [t for t in model.state_dict().values() if t.is_floating_point()]
+        torch._foreach_lerp_(avg, now, 1.0 - d)
 
 
 def _check_batch(batch: dict[str, Any], cfg: TrainConfig, step: int) -> None:

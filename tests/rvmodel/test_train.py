@@ -61,6 +61,41 @@ def test_stop_and_resume_gives_the_identical_loss_curve(cache_url: str, tmp_path
 
 
 @pytest.mark.slow  # three `rvmodel train` processes: ~20 s idle, a minute on a busy machine
+def test_ema_weights_are_the_polyak_average_and_resume(cache_url: str, tmp_path: Path) -> None:
+    """train.ema_decay: the checkpoint's averaged weights follow the stated recurrence, load_model
+    returns them, and a stopped-and-resumed run ends with the same average as a straight one."""
+    import torch
+
+    from rvmodel.model import RVFuseNet
+    from rvmodel.train import EMA
+
+    torch.manual_seed(0)
+    model = RVFuseNet(TrainConfig.from_toml(TINY).model)
+    ema = EMA(model, 0.5)
+    w0 = next(iter(model.parameters())).detach().clone()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    ema.update(model, 0)  # d = min(0.5, 1 / 10): avg = w0 + 0.9 * 1
+    torch.testing.assert_close(next(iter(ema.model.parameters())), w0 + 0.9)
+    ema.update(model, 20)  # d = 0.5: halfway to w0 + 1
+    torch.testing.assert_close(next(iter(ema.model.parameters())), w0 + 0.95)
+
+    cfg = _cfg(6)
+    cfg = replace(cfg, train=replace(cfg.train, ema_decay=0.9))
+    train(cache_url, tmp_path / "straight", cfg)
+    state = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
+    loaded, _ = load_model(tmp_path / "straight")
+    for name, t in loaded.state_dict().items():
+        torch.testing.assert_close(t, state["ema"][name], rtol=0, atol=0)
+    assert any(not torch.equal(state["ema"][k], state["model"][k]) for k in state["model"])
+    train(cache_url, tmp_path / "resumed", cfg, stop_at=3)
+    train(cache_url, tmp_path / "resumed", cfg, resume=True)
+    resumed = load_checkpoint(tmp_path / "resumed" / "checkpoint.pt")
+    for k in state["ema"]:
+        torch.testing.assert_close(resumed["ema"][k], state["ema"][k], rtol=0, atol=0)
+
+
 def test_killed_run_resumes_to_the_same_curve(cache_url: str, tmp_path: Path) -> None:
     """SIGKILL a `rvmodel train` process after its first checkpoint, resume, compare."""
     cfg_path = tmp_path / "cfg.toml"
