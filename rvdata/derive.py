@@ -123,12 +123,12 @@ def sweep_points(r: NDArray[np.float32], az: NDArray[np.float32], el: NDArray[np
     trig = ws["trig"]
     np.cos(az, out=cos_az)
     np.sin(az, out=sin_az)
-    np.negative(sin_az, out=pts["neg_sin"])
     np.cos(el, out=trig)
-    if USE_KERNELS and _kernels.AVAILABLE:  # the same products, in one compiled pass
+    if USE_KERNELS and _kernels.AVAILABLE:  # the same products, in one compiled pass (no -sin)
         np.sin(el, out=ws["sin_el"])
         _kernels.points_pass(r, trig, ws["sin_el"], cos_az, sin_az, valid, xyz[0], xyz[1], xyz[2], pts["vf"])
         return pts
+    np.negative(sin_az, out=pts["neg_sin"])
     np.copyto(pts["vf"], valid)  # 1.0 / 0.0
     np.multiply(r, trig, out=trig)  # rxy = r cos(el)
     np.multiply(trig, cos_az, out=xyz[0])

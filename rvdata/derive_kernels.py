@@ -81,14 +81,14 @@ if os.environ.get("RVDATA_NUMBA", "1") != "0":
                          sin_d: Any, vf_d: Any, index: Any, out: Any, gathered: Any) -> None:
             """out[:, i] = R_z(-theta_i) (m @ s[index[i]] - q_i) * mask + 0, mask = vf_d[i]
             where index[i] >= 0 else 0; a negative index wraps (numpy take, mode="wrap").
-            ``gathered``: (3, P) scratch (the gather first, then a loop that vectorizes)."""
+            ``gathered``: (3, P) scratch."""
             m00, m01, m02, m03 = m[0, 0], m[0, 1], m[0, 2], m[0, 3]
             m10, m11, m12, m13 = m[1, 0], m[1, 1], m[1, 2], m[1, 3]
             m20, m21, m22, m23 = m[2, 0], m[2, 1], m[2, 2], m[2, 3]
             n = sx.shape[0]
             o0, o1, o2 = out[0], out[1], out[2]
             g0, g1, g2 = gathered[0], gathered[1], gathered[2]
-            for i in range(n):
+            for i in range(n):  # the gather first, then a loop that vectorizes
                 j = index[i]
                 jj = j + n if j < 0 else j
                 if jj < 0 or jj >= n:

@@ -17,6 +17,7 @@ Notation: N: samples of a part, M_max: objects of the part's fullest sample.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -25,7 +26,7 @@ from typing import Any, Literal
 import crc32c as _crc32c
 import numcodecs.blosc as _blosc
 import numpy as np
-from numcodecs.zstd import Zstd as _Zstd
+import zstandard
 
 from rvdata.cache.limits import (
     MAX_BOX_ID_BYTES,
@@ -333,7 +334,23 @@ def crc_ok(data: bytes | memoryview) -> bool:
     return _crc32c.crc32c(mv[:-4]) == int.from_bytes(mv[-4:], "little")
 
 
-_ZSTD = _Zstd()
+_tls = threading.local()
+
+
+def _zstd_decode(payload: memoryview, size: int) -> bytes:
+    """One zstd frame of declared content size ``size`` -> its bytes. A per-thread
+    zstandard decompression context: numcodecs' Zstd makes a new one per call (about 20 us,
+    more than decoding a small chunk). Trailing data after the frame is an error."""
+    d = getattr(_tls, "zstd", None)
+    if d is None:
+        d = _tls.zstd = zstandard.ZstdDecompressor()
+    try:
+        raw = d.decompress(payload, allow_extra_data=False)
+    except zstandard.ZstdError as e:
+        raise CorruptionError(f"does not decompress (zstd: {e})") from None
+    if len(raw) != size:
+        raise CorruptionError(f"decompressed to {len(raw)} bytes, header says {size}")
+    return raw
 
 
 def decode_chunk(data: bytes | memoryview, layout: ChunkLayout, out: np.ndarray | None = None) -> np.ndarray:
@@ -360,7 +377,7 @@ def decode_chunk(data: bytes | memoryview, layout: ChunkLayout, out: np.ndarray 
                               f"{'at most ' if layout.dtype == object else ''}{want}")
     try:
         if layout.dtype == object:
-            raw = _ZSTD.decode(payload) if layout.compressor == "zstd" else _blosc.decompress(payload)
+            raw = _zstd_decode(payload, size) if layout.compressor == "zstd" else _blosc.decompress(payload)
             if len(raw) != size:
                 raise CorruptionError(f"decompressed to {len(raw)} bytes, header says {size}")
             return decode_vlen_utf8(bytes(raw), shape)
@@ -371,7 +388,7 @@ def decode_chunk(data: bytes | memoryview, layout: ChunkLayout, out: np.ndarray 
         if layout.compressor == "blosc":
             _blosc.decompress(payload, out)
         else:
-            _ZSTD.decode(payload, out=out)
+            out.reshape(-1).view(np.uint8)[:] = np.frombuffer(_zstd_decode(payload, size), np.uint8)
         return out
     except CorruptionError:
         raise

@@ -18,6 +18,7 @@ import numpy as np
 
 from rvdata.cache.codecs import ChunkLayout, crc_ok, decode_chunk, layout_from_metadata
 from rvdata.cache.layout import parse_json
+from rvdata.cache.sweep_cache import SweepCache
 from rvdata.cache.tables import (
     FRAMES,
     SWEEPS,
@@ -28,7 +29,7 @@ from rvdata.cache.tables import (
     required_paths,
     table_layout_problems,
 )
-from rvdata.derive import FEATURE_SLOTS, SPHERICAL_KEYS
+from rvdata.derive import FEATURE_SLOTS, SPHERICAL_KEYS, SweepMemo
 from rvdata.errors import CorruptionError, SchemaError
 
 
@@ -88,19 +89,21 @@ def check_layouts(part: Any, names: list[str], *, n: int, S: int, here: str,
 
 
 def read_table_sample(cache: Any, part: Any, row: int, owned: bool,
-                      memo: dict[tuple[str, int, str], np.ndarray] | None = None
-                      ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+                      sweeps: SweepCache | None = None, out: dict[str, np.ndarray] | None = None,
+                      ) -> tuple[dict[str, Any], dict[str, np.ndarray], list[SweepMemo | None] | None]:
     """A 3.x sample: its frame row, then the K sweep rows it names (SPEC.md section 4).
+    -> (stored arrays, output arrays, per-sweep derivation memos or None).
 
-    ``memo`` (read_many): sweep chunks already decoded in this call, by (group, sweep row,
-    array); each distinct sweep row is then read and decoded once per call and copied into
-    every sample that uses it. A sweep reference is bounded before anything is read with it.
+    ``sweeps`` (read_many): sweep rows decoded earlier (rvdata/cache/sweep_cache.py); each
+    row is read and decoded once while it is kept and copied into every sample that uses
+    it. ``out``: preallocated output arrays for some of the sample's keys (the rest are
+    allocated). A sweep reference is bounded before anything is read with it.
     """
     K = cache.K
     layouts = part.load_layouts()
     frame_names = [n for n in layouts if n.startswith(FRAMES + "/")]
     shard, ranges, names = cache._plan(part, row, frame_names)
-    out = cache._allocate()
+    out = cache._allocate(out)
     stored: dict[str, Any] = {}
     for name, blob in zip(names, cache._read_ranges(ranges, part, row), strict=True):
         short = name.split("/", 1)[1]
@@ -125,41 +128,46 @@ def read_table_sample(cache: Any, part: Any, row: int, owned: bool,
         return None if short == "prev_row" else spherical[short][k]
 
     todo: list[tuple[int, Any]] = []  # (k, plan) to read
-    known: list[tuple[int, str, np.ndarray]] = []  # (k, name, decoded earlier in this call)
+    entries = [sweeps.entry(part.group, r) for r in rows] if sweeps is not None else None
     for k, r in enumerate(rows):
         names_k = sweep_all if k else sweep_first
-        if memo is not None:
-            known += [(k, n, memo[(part.group, r, n)]) for n in names_k if (part.group, r, n) in memo]
-            names_k = [n for n in names_k if (part.group, r, n) not in memo]
+        if entries is not None:
+            names_k = [n for n in names_k if n not in entries[k].arrays]
         if names_k:
             todo.append((k, cache._plan(part, r, names_k, where=f"{where}, sweep {k} (sweep row {r})")))
     blobs = cache._read_ranges([rng for _, (_, rngs, _) in todo for rng in rngs], part, row)
     pos = 0
     for k, (sh, rngs, nms) in todo:
         for name, blob in zip(nms, blobs[pos : pos + len(rngs)], strict=True):
-            try:
-                value = decode_chunk(blob, layouts[name], dest_of(name.split("/", 1)[1], k))
+            try:  # kept rows decode into arrays of their own (the sample gets a copy)
+                value = decode_chunk(blob, layouts[name],
+                                     None if entries is not None else dest_of(name.split("/", 1)[1], k))
             except CorruptionError as e:
                 raise CorruptionError(f"{where}: chunk of array {name!r} (sweep row {rows[k]}, "
                                       f"shard {sh}) {e}") from None
-            if memo is not None:
-                memo[(part.group, rows[k], name)] = value
-            if name.endswith("/prev_row"):
+            if entries is not None:
+                entries[k].arrays[name] = value
+            elif name.endswith("/prev_row"):
                 check_prev(int(value), rows[k - 1], k, rows[k], where)
         pos += len(rngs)
-    for k, name, seen in known:
-        short = name.split("/", 1)[1]
-        if short == "prev_row":
-            check_prev(int(seen), rows[k - 1], k, rows[k], where)
-        else:
-            dest = dest_of(short, k)
-            assert dest is not None
-            dest[...] = seen
+    for k, entry in enumerate(entries or ()):
+        for name in sweep_all if k else sweep_first:
+            short = name.split("/", 1)[1]
+            if short == "prev_row":
+                check_prev(int(entry.arrays[name]), rows[k - 1], k, rows[k], where)
+            else:
+                dest = dest_of(short, k)
+                assert dest is not None
+                dest[...] = entry.arrays[name]
     out["current_index"][K - 2] ^= out["warp_index"][K - 2]  # stored XOR the warp (SPEC.md §4)
     stored.update({n: spherical[n] for n in SPHERICAL_KEYS})
     for n in ("point_index", "warp_index", "current_index", "cell_class", "cell_instance"):
         stored[n] = out[n]
-    return cache._check_values(part, row, stored), out
+    memos: list[SweepMemo | None] | None = None
+    if entries is not None:
+        memos = [entry.memo for entry in entries]
+        sweeps.trim()  # type: ignore[union-attr]
+    return cache._check_values(part, row, stored), out, memos
 
 
 def read_zarr_table_sample(cache: Any, part: Any, row: int) -> dict[str, Any]:

@@ -47,8 +47,9 @@ from rvdata.cache.manifest import manifest_problems, read_manifest_file
 from rvdata.cache.parts import _Part, carve
 from rvdata.cache.read_tables import prefetch_tables, read_table_sample, read_zarr_table_sample
 from rvdata.cache.spec import read_cache_metadata
+from rvdata.cache.sweep_cache import PER_CALL_ROWS, SweepCache
 from rvdata.contract import INDEX_ARRAYS, KEY_BY_NAME, value_bounds
-from rvdata.derive import CURRENT_KEYS, SPHERICAL_KEYS, derive_sample
+from rvdata.derive import CURRENT_KEYS, SPHERICAL_KEYS, SweepMemo, derive_sample
 from rvdata.errors import CorruptionError, SchemaError
 
 logger = logging.getLogger(__name__)
@@ -68,6 +69,7 @@ class Cache:
         self._fds: OrderedDict[str, int] = OrderedDict()
         self._fd_lock = threading.Lock()
         self._zarr_arrays: dict[tuple[str, str], Any] = {}
+        self._sweeps: SweepCache | None = None  # keep_sweeps
         self.fs, self.root = cache_fs(url, self.storage_options)
         self._local = is_local(self.fs)
         try:
@@ -249,27 +251,51 @@ class Cache:
     def _read_stored(self, part: _Part, row: int, owned: bool = False
                      ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         if part.load_layouts() and part.tables:
-            return read_table_sample(self, part, row, owned)
+            stored, out, _ = read_table_sample(self, part, row, owned)
+            return stored, out
         shard, ranges, names = self._plan(part, row)
         blobs = self._read_ranges(ranges, part, row)
         return self._decode(part, row, shard, dict(zip(names, blobs, strict=True)), owned)
 
-    def _allocate(self) -> dict[str, np.ndarray]:
-        """One sample's output arrays (catalog dtypes and shapes), carved out of one allocation."""
-        return carve([(n, KEY_BY_NAME[n].numpy_dtype, KEY_BY_NAME[n].shape(K=self.K, H=self.H, W=self.W, M=0))
-                      for n in _OUT])
+    def _allocate(self, given: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """One sample's output arrays (catalog dtypes and shapes), carved out of one allocation;
+        ``given``: preallocated ones for some keys (C-contiguous, checked), used as they are."""
+        shapes = {n: KEY_BY_NAME[n].shape(K=self.K, H=self.H, W=self.W, M=0) for n in _OUT}
+        given = {n: a for n, a in (given or {}).items() if n in shapes}
+        for n, a in given.items():
+            if a.shape != shapes[n] or a.dtype != KEY_BY_NAME[n].numpy_dtype or not a.flags.c_contiguous:
+                raise ValueError(f"out[{n!r}]: expected a C-contiguous {KEY_BY_NAME[n].numpy_dtype} "
+                                 f"array of shape {shapes[n]}, got {a.dtype} {a.shape}")
+        rest = carve([(n, KEY_BY_NAME[n].numpy_dtype, shapes[n]) for n in _OUT if n not in given])
+        return {**rest, **given}
 
-    def read_many(self, indices: Any) -> list[dict[str, Any]]:
+    def keep_sweeps(self, rows: int) -> None:
+        """Keep up to ``rows`` decoded sweep rows (3.x parts) across ``read_many`` calls, with
+        their per-sweep derived arrays (rvdata/cache/sweep_cache.py; about 2.4 MB a row at
+        32 x 1088): a stream reading runs of consecutive frames decodes each sweep once.
+        0: keep nothing between calls (each call still shares rows among its samples)."""
+        self._sweeps = SweepCache(rows, self.K) if rows > 0 else None
+
+    def read_many(self, indices: Any, out: list[dict[str, np.ndarray]] | None = None
+                  ) -> list[dict[str, Any]]:
         """The contract dicts of many manifest rows; on object storage every byte range of
-        all of them is fetched in one concurrent request batch (local disk: one by one)."""
+        all of them is fetched in one concurrent request batch (local disk: one by one).
+        3.x parts: each sweep row is decoded (and its per-sweep arrays derived) once per call,
+        or once while kept (``keep_sweeps``). ``out`` (3.x parts): per sample, preallocated
+        arrays for some keys of its dict (e.g. slots of a batch) that the sample is written
+        into; the bits are those of ``cache[i]`` either way."""
         locs = [self._locate(int(i)) for i in indices]
+        if out is not None and len(out) != len(locs):
+            raise ValueError(f"read_many: {len(out)} output dicts for {len(locs)} samples")
         if any(p.load_layouts() is not None and p.tables for p, _ in locs):
-            memo: dict[tuple[str, int, str], np.ndarray] = {}  # each sweep row decoded once per call
+            sweeps = self._sweeps if self._sweeps is not None else SweepCache(PER_CALL_ROWS, self.K)
             tables = [(p, r) for p, r in locs if p.tables]
             _tls.prefetched = None if self._local or not tables else prefetch_tables(self, tables)
             try:
-                return [_derive_checked(p, r, *(read_table_sample(self, p, r, False, memo) if p.tables
-                                                else self._read_stored(p, r))) for p, r in locs]
+                return [_derive_checked(p, r, *(read_table_sample(self, p, r, False, sweeps,
+                                                                  out[j] if out is not None else None)
+                                                if p.tables else self._read_stored(p, r)))
+                        for j, (p, r) in enumerate(locs)]
             finally:
                 _tls.prefetched = None
         if self._local:
@@ -360,9 +386,10 @@ _tls = threading.local()
 
 
 def _derive_checked(part: _Part, row: int, stored: dict[str, Any],
-                    out: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+                    out: dict[str, np.ndarray] | None = None,
+                    memos: list[SweepMemo | None] | None = None) -> dict[str, Any]:
     try:
-        return derive_sample(stored, out=out)
+        return derive_sample(stored, out=out, memos=memos)
     except np.linalg.LinAlgError as e:  # a singular current_SE3_sensor
         raise CorruptionError(f"{part.where(row)}: current_SE3_sensor cannot be inverted ({e})") from None
 
