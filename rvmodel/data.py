@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from rvdata.contract import SAMPLE_KEYS
+from rvdata.contract import KEY_BY_NAME, SAMPLE_KEYS
 from rvdata.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -49,6 +49,8 @@ OBJECT_KEYS = tuple(k.name for k in SAMPLE_KEYS if k.per_object and k.dtype != "
 # Images (last dims row, col) cropped as they are, and the flat cell-index maps remapped.
 IMAGE_KEYS = tuple(k.name for k in SAMPLE_KEYS if k.dims[-2:] == ("row", "col") and k.values != "cell_index")
 CELL_INDEX_KEYS = tuple(k.name for k in SAMPLE_KEYS if k.values == "cell_index")
+# Batch keys the reader writes straight into the batch tensors (uncropped streams): the images.
+DIRECT_KEYS = tuple(k for k in FIXED_KEYS if KEY_BY_NAME[k].dims[-2:] == ("row", "col"))
 
 
 def _open(url: str, storage_options: dict[str, Any]) -> Any:
@@ -121,29 +123,87 @@ class CroppedCache:
         return {**s, "box_num_points": counts.astype(np.int32)}
 
 
-def _stack(arrays: Sequence[np.ndarray]) -> torch.Tensor:
-    """np.stack as a tensor; in a DataLoader worker straight into shared memory, as torch's
-    default collate does (else pickling the batch copies every tensor into shared memory
-    once more: 4.2 ms per dense sample, bench/bench_cache.py)."""
+def _empty(shape: tuple[int, ...], dtype: np.dtype[Any]) -> torch.Tensor:
+    """An uninitialised tensor; in a DataLoader worker in shared memory, as torch's default
+    collate makes them (else pickling the batch copies every tensor into shared memory once
+    more: 4.2 ms per dense sample, bench/bench_cache.py)."""
+    tdtype = torch.from_numpy(np.empty(0, dtype)).dtype
     if get_worker_info() is None:
-        return torch.from_numpy(np.stack(arrays))
+        return torch.empty(shape, dtype=tdtype)
+    nbytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
+    storage = torch.UntypedStorage._new_shared(nbytes)
+    if nbytes >= 1 << 20:
+        _populate(storage.data_ptr(), nbytes)
+    return torch.empty(0, dtype=tdtype).set_(storage).view(shape)
+
+
+_MADV_POPULATE_WRITE = 23  # Linux >= 5.14
+_madvise: Any = None
+
+
+def _populate(ptr: int, nbytes: int) -> None:
+    """Map a fresh shared-memory buffer's pages in one madvise call instead of one page
+    fault per 4 KiB page on first write; a no-op where the kernel lacks it."""
+    global _madvise
+    if _madvise is None:
+        import ctypes
+        import ctypes.util
+
+        try:
+            f = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).madvise
+            f.argtypes, f.restype = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int], ctypes.c_int
+            _madvise = f
+        except (OSError, AttributeError):
+            _madvise = False
+    if _madvise:
+        start = ptr - ptr % 4096
+        _madvise(start, nbytes + ptr - start, _MADV_POPULATE_WRITE)
+
+
+def _stack(arrays: Sequence[np.ndarray], out: torch.Tensor | None = None) -> torch.Tensor:
+    """np.stack as a tensor (``_empty``); ``out``: a tensor whose slots may already hold
+    the arrays (a sample read straight into its batch slot is not copied again)."""
     first = arrays[0]
-    dtype = torch.from_numpy(first[:0].reshape(-1)).dtype
-    shape = (len(arrays), *first.shape)
-    storage = torch.UntypedStorage._new_shared(int(np.prod(shape)) * first.dtype.itemsize)
-    out = torch.empty(0, dtype=dtype).set_(storage).view(shape)
-    np.stack(arrays, out=out.numpy())
+    if out is None:
+        out = _empty((len(arrays), *first.shape), first.dtype)
+    dst = out.numpy()
+    for b, a in enumerate(arrays):
+        slot = dst[b]
+        if not (a.ctypes.data == slot.ctypes.data and a.strides == slot.strides and a.shape == slot.shape
+                and a.dtype == slot.dtype):
+            slot[...] = a
     return out
 
 
-def collate(samples: Sequence[dict[str, np.ndarray]], indices: Sequence[int] | None = None) -> dict[str, Any]:
+def batch_slots(keys: Sequence[str], B: int, shapes: dict[str, tuple[int, ...]]) -> dict[str, torch.Tensor]:
+    """Uninitialised (B, ...) tensors of the catalog dtypes for ``keys``, views of one
+    allocation (``_empty``: shared memory in a worker, so one file handed over per batch),
+    into which a reader can write each sample's arrays directly. 64-byte aligned."""
+    sizes = {k: int(np.prod((B, *shapes[k]))) * KEY_BY_NAME[k].numpy_dtype.itemsize for k in keys}
+    starts, total = {}, 0
+    for k in keys:
+        starts[k] = total
+        total += -(-sizes[k] // 64) * 64
+    buf = _empty((total,), np.dtype(np.uint8))
+    out = {}
+    for k in keys:
+        dt = torch.from_numpy(np.empty(0, KEY_BY_NAME[k].numpy_dtype)).dtype
+        out[k] = buf[starts[k] : starts[k] + sizes[k]].view(dt).view((B, *shapes[k]))
+    return out
+
+
+def collate(samples: Sequence[dict[str, np.ndarray]], indices: Sequence[int] | None = None,
+            slots: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
     """Stack samples into tensors; objects are padded to the batch's largest M.
 
     Adds ``object_mask`` (B, M) bool; ``box_valid`` is False on padding, ``box_class`` 0.
     ``box_id`` becomes a list (B) of lists of str (torch cannot carry str tensors);
     ``index`` (B,) int64 holds the cache index of each sample when given.
+    ``slots``: batch tensors (``batch_slots``) that become the batch's tensors of their keys;
+    arrays already in their slot are not copied.
     """
-    batch: dict[str, Any] = {k: _stack([s[k] for s in samples]) for k in FIXED_KEYS}
+    slots = slots or {}
+    batch: dict[str, Any] = {k: _stack([s[k] for s in samples], slots.get(k)) for k in FIXED_KEYS}
     M = max(1, max(len(s["boxes"]) for s in samples))
     B = len(samples)
     T1 = samples[0]["box_valid"].shape[1] if samples[0]["box_valid"].ndim == 2 else 7
@@ -230,7 +290,8 @@ class CacheStream(IterableDataset):
                  split: Sequence[str] = (), variants: Sequence[int] = (),
                  scenes: Sequence[str] = (), crop_width: int = 0, crop_center_deg: float = 0.0,
                  crop_jitter_deg: float = 0.0,
-                 storage_options: dict[str, Any] | None = None, augment_online: int = 0) -> None:
+                 storage_options: dict[str, Any] | None = None, augment_online: int = 0,
+                 sweep_rows: int | None = None) -> None:
         super().__init__()
         if not 0 <= rank < world_size:
             raise ConfigError(f"data: rank {rank} outside world size {world_size}")
@@ -267,9 +328,13 @@ class CacheStream(IterableDataset):
             self.parts = np.repeat(self.parts, v)
         self._augmenter: Any = None
         self.spec = dict(cache.spec)
+        self._shape = (int(cache.K), int(cache.H), int(cache.W))
         del cache
         self._cache: Any = None
         self._cache_pid = -1
+        self._point_index: np.ndarray | None = None
+        # sweep rows each worker keeps decoded (rvdata Cache.keep_sweeps; None: 2 (block + K))
+        self.sweep_rows = sweep_rows
         self.epoch, self.skip = 0, 0
 
     @property
@@ -294,16 +359,39 @@ class CacheStream(IterableDataset):
         wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
         if self._cache is None or self._cache_pid != os.getpid():  # per process: no handle crosses a fork
             self._cache, self._cache_pid = _open(self.url, self.storage_options), os.getpid()
+            if hasattr(self._cache, "keep_sweeps"):  # a block's frames share their sweeps
+                self._cache.keep_sweeps(self.sweep_rows if self.sweep_rows is not None
+                                        else 2 * (self.block_size + self._shape[0]))
         mine = self.batches(self.epoch)[self.skip:][wid::nw]
+        direct = not self.augment_online and not 0 < self.crop_width < self._shape[2]
         for idx in mine:
-            samples = [self._crop(s, int(i)) for s, i in zip(self._samples(idx), idx, strict=True)]
-            yield collate(samples, (idx // (self.augment_online + 1)).tolist())
+            slots = self._slots(len(idx)) if direct else None
+            samples = [self._crop(s, int(i)) for s, i in zip(self._samples(idx, slots), idx, strict=True)]
+            yield collate(samples, (idx // (self.augment_online + 1)).tolist(), slots)
 
-    def _samples(self, items: np.ndarray) -> list[dict[str, np.ndarray]]:
+    def _slots(self, B: int) -> dict[str, torch.Tensor]:
+        """The batch's image tensors, which the reader fills sample by sample (no crop)."""
+        K, H, W = self._shape
+        return batch_slots(DIRECT_KEYS, B, {k: KEY_BY_NAME[k].shape(K=K, H=H, W=W, M=0) for k in DIRECT_KEYS})
+
+    def _samples(self, items: np.ndarray, slots: dict[str, torch.Tensor] | None = None
+                 ) -> list[dict[str, np.ndarray]]:
         """Stream items -> samples, one ``read_many`` per batch (the reader shares work and
-        requests between them); with augment_online, variants re-projected from variant 0."""
+        requests between them; ``slots``: written straight into the batch's tensors); with
+        augment_online, variants re-projected from variant 0."""
         v = self.augment_online + 1
-        samples = list(self._cache.read_many([int(i) // v for i in items]))
+        rows = [int(i) // v for i in items]
+        if slots is not None:
+            arrays = {k: t.numpy() for k, t in slots.items()}
+            # point_index is not batched: one buffer per worker, reused (collate drops it)
+            K, H, W = self._shape
+            if self._point_index is None or len(self._point_index) < len(rows):
+                self._point_index = np.empty((len(rows), K, H, W), np.int32)
+            arrays["point_index"] = self._point_index
+            samples = list(self._cache.read_many(rows, out=[{k: a[b] for k, a in arrays.items()}
+                                                            for b in range(len(rows))]))
+        else:
+            samples = list(self._cache.read_many(rows))
         if not self.augment_online:
             return samples
         for j, item in enumerate(items):
@@ -330,6 +418,7 @@ class CacheStream(IterableDataset):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_cache"] = None  # never ship an open cache to a spawned worker
+        state["_point_index"] = None
         state["_augmenter"] = None
         return state
 
