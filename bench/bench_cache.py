@@ -15,9 +15,10 @@ machine hits every method alike. zarr-python's default read path (Cache.read_zar
 the default cache; the fast path also reads it from a moto S3 server on 127.0.0.1 (in
 its own process, then in-process as the test fixture runs it).
 Streaming (issue 16): CacheStream with one DataLoader worker against the same batches read
-from the npz files by the same DataLoader machinery (one worker) and against the npz loop
-(np.load per sample in the reading process), samples/s of wall time after the first batch,
-in interleaved rounds; the CPU time of the reading process is printed beside it.
+from the npz files by the same DataLoader machinery (one worker, same collate: the target's
+baseline, bench/README.md) and against the npz loop (np.load per sample in the reading
+process, no hand-over), samples/s of wall time after the first batch, in interleaved
+rounds; the CPU time per sample of each way of reading in one process is printed beside it.
 Ratios are against npz measured in the same run. No timing is asserted anywhere.
 """
 
@@ -354,10 +355,13 @@ def main(argv: list[str] | None = None) -> None:
             print(f"\nStreaming, default cache, batch {args.batch}, one epoch of {n} samples per round, "
                   f"median of {args.stream_rounds} rounds (load average {load:.1f}; reading process CPU "
                   f"{time.process_time() - t_cpu:.1f} s)")
-            print(f"  {'method':36s} {'samples/s':>10s} {'x npz loop':>10s}")
-            print(f"  {'npz loop (np.load, random reads)':36s} {loop:10.1f} {1.0:10.2f}")
+            like = srates["npz via DataLoader, 1 worker"]
+            print("  target (issue 16, bench/README.md): CacheStream >= 2x the same batches of the npz files "
+                  "through the same one-worker DataLoader and collate (like for like: both pay the hand-over)")
+            print(f"  {'method':36s} {'samples/s':>10s} {'x npz DataLoader':>16s} {'x npz loop':>10s}")
+            print(f"  {'npz loop (np.load, random reads)':36s} {loop:10.1f} {loop / like:16.2f} {1.0:10.2f}")
             for label, r in srates.items():
-                print(f"  {label:36s} {r:10.1f} {r / loop:10.2f}")
+                print(f"  {label:36s} {r:10.1f} {r / like:16.2f} {r / loop:10.2f}")
             cpu = stream_cpu(caches["rvcache default"], npz, batch_size=args.batch, rounds=args.stream_rounds)
             base_ms = cpu["np.load loop (stream order)"]
             print(f"  CPU per sample in one process, best of {args.stream_rounds} rounds:")

@@ -49,7 +49,9 @@ Placement = Literal["sweep", "frame", "none"]
 # "blosc:<cname>:<level>:<shuffle>". Chosen by measurement (bench/bench_codecs.py,
 # bench/bench_cache.py; SPEC.md "Storage choices"): blosc lz4 + byte shuffle for the big
 # sweep channels and index maps (zstd-1's bytes or fewer, 2-3x its decode speed), plain zstd 1
-# for azimuth_rad (its near-linear rows are long zstd matches) and the small frame arrays.
+# for the small frame arrays. azimuth_rad: lz4 too since rvcache 3.0 readers of issue 16
+# (zstd 1 is 2.6x smaller on its near-linear rows, but decodes 5x slower: +0.003x bytes per
+# sample buys 4 % of a random read).
 ZSTD1 = "zstd:1"
 LZ4 = "blosc:lz4:5:shuffle"
 
@@ -121,7 +123,7 @@ def _channel(name: str, units: str, meaning: str, *, derived: bool = False) -> K
         return KeySpec(name, "float32", _SWEEP_IMG, units, meaning + " (derived; stored for speed)",
                        key=False, channel=slot, stored_v2="optional", stored_v3="optional", codec=LZ4)
     return KeySpec(name, "float32", _SWEEP_IMG, units, meaning, key=False, channel=slot,
-                   placement="sweep", table_dims=_IMG, codec=ZSTD1 if name == "azimuth_rad" else LZ4)
+                   placement="sweep", table_dims=_IMG, codec=LZ4)
 
 
 # In the order of the contract dict (keys) and of the content hash (HASH_ORDER, below).

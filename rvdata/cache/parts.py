@@ -111,8 +111,8 @@ class _Part:
     def ensure_indexes(self, shard: int, row: int, names: list[str] | None = None,
                        where: str | None = None) -> None:
         layouts = self.load_layouts()
-        todo = [lay for name, lay in layouts.items()
-                if (names is None or name in names) and (name, shard) not in self.indexes]
+        todo = [layouts[name] for name in (layouts if names is None else names)
+                if (name, shard) not in self.indexes]
         if not todo:
             return
         blobs = self.cache._read_ranges(

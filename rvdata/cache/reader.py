@@ -231,9 +231,7 @@ class Cache:
             return [pre[r] for r in ranges]
         try:
             if self._local:
-                out = []
-                for path, start, end in ranges:
-                    out.append(os.pread(self._fd(path), end - start, start))
+                out = _pread_coalesced(self._fd, ranges)
             else:
                 out = retry_reads(lambda: list(self.fs.cat_ranges(
                     [r[0] for r in ranges], [r[1] for r in ranges], [r[2] for r in ranges],
@@ -334,10 +332,9 @@ class Cache:
         shard, j = divmod(row, S)
         part.ensure_indexes(shard, row, names_in, where)
         ranges, names = [], []
-        for name, lay in layouts.items():
-            if names_in is not None and name not in names_in:
-                continue
-            off, nbytes = (int(x) for x in part.indexes[(name, shard)][j])
+        for name in layouts if names_in is None else names_in:  # names_in: in layout order
+            lay = layouts[name]
+            off, nbytes = part.indexes[(name, shard)][j].tolist()
             problem = entry_problem(off, nbytes, lay)
             if problem is not None:
                 raise CorruptionError(f"{where or part.where(row)}: chunk of array {name!r} (shard {shard}) "
@@ -383,6 +380,31 @@ class Cache:
 
 
 _tls = threading.local()
+
+
+def _pread_coalesced(fd_of: Any, ranges: list[tuple[str, int, int]]) -> list[Any]:
+    """Local reads, in the order asked: ranges that continue one another in the same file
+    (a sample's sweep rows are consecutive rows of a shard) are read with one pread and
+    handed out as memoryview slices; a short read gives short slices (the caller checks
+    every length)."""
+    out: list[Any] = [None] * len(ranges)
+    order = sorted(range(len(ranges)), key=lambda i: ranges[i][:2])
+    i, n = 0, len(order)
+    while i < n:
+        path, start, end = ranges[order[i]]
+        k = i + 1
+        while k < n and ranges[order[k]][0] == path and ranges[order[k]][1] == end:
+            end = ranges[order[k]][2]
+            k += 1
+        blob = os.pread(fd_of(path), end - start, start)
+        if k == i + 1:
+            out[order[i]] = blob
+        else:
+            mv = memoryview(blob)
+            for j in order[i:k]:
+                out[j] = mv[ranges[j][1] - start : ranges[j][2] - start]
+        i = k
+    return out
 
 
 def _derive_checked(part: _Part, row: int, stored: dict[str, Any],
