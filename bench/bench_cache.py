@@ -136,8 +136,8 @@ def write_tar(folder: str, samples: list[dict[str, Any]], per_shard: int = 16) -
         path = os.path.join(folder, name)
         with tarfile.open(path) as tar:
             for m in tar.getmembers():
-                i, key, _ = m.name.split(".")
-                index[int(i)] = (path, {**index[int(i)][1], key: (m.offset_data, m.size)})
+                num, key, _ = m.name.split(".")
+                index[int(num)] = (path, {**index[int(num)][1], key: (m.offset_data, m.size)})
     return index
 
 
@@ -269,7 +269,11 @@ def _s3_servers() -> Any:
                 proc.kill()
                 raise
             time.sleep(0.3)
-    yield "own process", server, lambda: (proc.terminate(), proc.wait())
+    def stop() -> None:
+        proc.terminate()
+        proc.wait()
+
+    yield "own process", server, stop
     threaded, handle = start_s3_server("bench2")
     yield "ThreadedMotoServer in the reader's process", threaded, handle.stop
 

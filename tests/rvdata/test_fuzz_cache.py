@@ -186,7 +186,7 @@ CASES: list[tuple[str, Mutation, str | None, str]] = [
     ("marker_group_outside", _edit_json("parts/scene-a.commit.json", lambda d: _set(d, "group", "../../elsewhere/x.zarr")), None, ""),
     ("row_2_28", _manifest(0, row=2**28), "read", r"scene-a.*lists row 268435456, the part holds 3"),
     ("vlen_count_ffffffff", lambda r: _append_chunk(_shard(r, "frames/box_id"), 1, bytes(Zstd(level=1).encode(b"\xff\xff\xff\xff"))), "read", r"box_id.*(claims 4294967295 strings|declares)"),
-    ("zstd_1tib", lambda r: _append_chunk(_shard(r, "sweeps/azimuth_rad"), 1, _zstd_claiming(2**40)), "read", r"azimuth_rad.*declares 1099511627776 bytes"),
+    ("zstd_1tib", lambda r: _append_chunk(_shard(r, "frames/cell_instance"), 1, _zstd_claiming(2**40)), "read", r"cell_instance.*declares 1099511627776 bytes"),
     ("blosc_1tib", lambda r: _append_chunk(_shard(r, "sweeps/range_m"), 1, _blosc_claiming(2**31)), "read", r"range_m.*blosc header declares 2147483648 bytes"),
     ("shard_index_2_40", _array_json("sweeps/range_m", lambda d: _set(d, "chunk_grid.configuration.chunk_shape", [2**40, 4, 16])), "read", r"range_m.*samples per shard"),
     ("boxes_1e9_objects", _array_json("frames/boxes", _shape_bomb), "read", r"boxes.*1000000000 object rows"),
