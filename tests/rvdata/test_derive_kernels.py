@@ -71,3 +71,24 @@ def test_kernels_are_used_and_can_be_switched_off(monkeypatch):
     derive_sample(split_sample(make_sample(5)))
     assert calls == []
     assert set(STORED_KEYS) <= set(split_sample(make_sample(5)))
+
+
+def test_without_numba_derive_runs_its_numpy_passes():
+    """RVDATA_NUMBA=0 (or numba missing): AVAILABLE False and the same bits from numpy."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from rvdata import derive, derive_kernels\n"
+        "from rvdata.derive import derive_sample, split_sample\n"
+        "from tests.rvdata.cache_factories import make_sample\n"
+        "assert not derive_kernels.AVAILABLE and not derive.USE_KERNELS\n"
+        "s = make_sample(7)\n"
+        "got = derive_sample(split_sample(s))\n"
+        "assert all(got[k].tobytes() == s[k].tobytes() for k in s if s[k].dtype != object)\n"
+    )
+    env = {**os.environ, "RVDATA_NUMBA": "0"}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
