@@ -44,7 +44,7 @@ def _rounds(methods: dict[str, Callable[[int], Any]], order: np.ndarray, rounds:
 
 
 def _top(fn: Callable[[], Any], n: int, lines: int) -> str:
-    pr = cProfile.Profile()
+    pr = cProfile.Profile(time.process_time)  # CPU time: the machine may be shared
     pr.enable()
     fn()
     pr.disable()
