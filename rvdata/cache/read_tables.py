@@ -217,6 +217,7 @@ def prefetch_tables(cache: Any, locs: list[tuple[Any, int]]) -> dict[tuple[str, 
     from rvdata.errors import RVDataError
 
     got: dict[tuple[str, int, int], bytes] = {}
+    kept = getattr(cache, "_sweeps", None)
 
     def fetch(ranges: list[tuple[str, int, int]], part: Any, row: int) -> None:
         todo = [r for r in dict.fromkeys(ranges) if r not in got]
@@ -251,8 +252,12 @@ def prefetch_tables(cache: Any, locs: list[tuple[Any, int]]) -> dict[tuple[str, 
             sweep_all = [n for n in p.layouts if n.startswith(SWEEPS + "/") and not n.endswith("/timestamp_us")]
             for k, sr in enumerate(rows):
                 names_k = sweep_all if k else [n for n in sweep_all if not n.endswith(("/warp_index", "/prev_row"))]
+                entry = kept.rows.get((p.group, sr)) if kept is not None else None
+                if entry is not None:  # decoded rows a kept sweep cache holds are not fetched again
+                    names_k = [n for n in names_k if n not in entry.arrays]
                 old = wanted.get((id(p), sr))
                 wanted[(id(p), sr)] = (p, sr, sorted(set(names_k) | set(old[2] if old else ())))
+        wanted = {key: w for key, w in wanted.items() if w[2]}
         load_indexes([(p, names, sr) for p, sr, names in wanted.values()])
         ranges = [rng for p, sr, names in wanted.values() for rng in cache._plan(p, sr, names)[1]]
         fetch(ranges, locs[0][0], locs[0][1])

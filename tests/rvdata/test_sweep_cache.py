@@ -98,3 +98,19 @@ def test_read_many_writes_into_given_slots(tiny_cache):
         cache.read_many([0], out=[{"features": np.zeros((1, 2), np.float32)}])
     with pytest.raises(ValueError, match="output dicts"):
         cache.read_many([0, 1], out=slots[:1])
+
+
+def test_kept_rows_on_an_object_store(tiny_cache, s3_server, s3_url):
+    """read_many on S3 with kept rows: the prefetch skips kept rows; samples unchanged."""
+    so = dict(s3_server.storage_options)
+    s3_server.filesystem().put(tiny_cache.url + "/", s3_url + "/", recursive=True)
+    local = open_cache(tiny_cache.url)
+    remote = open_cache(s3_url, **so)
+    remote.keep_sweeps(64)
+    for order in _orders(len(local))[:3]:
+        for lo in range(0, len(order), 3):
+            batch = order[lo : lo + 3]
+            for i, got in zip(batch, remote.read_many(batch), strict=True):
+                _bits(got, local[i])
+    assert remote._sweeps is not None
+    assert remote._sweeps.hits > 0
