@@ -25,7 +25,9 @@ scale head reads detached features and starts at a prior of ``t * motion_scale_m
 (1 m at t = 0), so that learning sigma never steers the backbone. ``input_height`` (off in
 every config: it lowered held-out AP) adds LaserNet's height channel z = r sin(phi).
 Training (rvmodel.loss): disentangled corners, alpha_t = 0.3 (``data.crop_jitter_deg`` exists
-but is off: it cost held-out AP on the ablation's scenes).
+but is off: it cost held-out AP on the ablation's scenes). Short runs (train-tiny) keep the
+learning rate constant and evaluate the Polyak average of the weights (``train.ema_decay``)
+instead of the paper's decay, which froze the box regression (README, "Training recipe").
 
 Notation: B: batch, K: sweeps, C_in = 7 input channels (6 features + valid; 8 with
 ``input_height``), H x W: range image, D: encoder channels, S: scales.

@@ -388,5 +388,6 @@ def test_mini_val_scenes_drive_profiles_that_mini_train_holds() -> None:
         names = MINI_SCENES[:count]
         train = {ego_profile(i) for i, n in enumerate(names) if n not in MINI_VAL_SCENES}
         val = {ego_profile(i) for i, n in enumerate(names) if n in MINI_VAL_SCENES}
-        assert val and val <= train, (count, val, train)
+        assert val, count
+        assert val <= train, (count, val, train)
     assert {ego_profile(i) for i in range(5)} == set(EGO_PROFILES)  # 5 scenes hold every profile
