@@ -69,9 +69,10 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
     m = evaluate(url, tmp_path / "run", tmp_path / "eval", splits=("mini_train", "mini_val"),
                  num_pictures=0).metrics["mean"]
     got = {"ap": m["ap"], "l2_m": m["l2_m"], "zero_motion_m": m["l2_zero_motion_m"]}
-    # The issue asks AP_0.7 >= 0.9 and L2 at 3 s <= 0.5 m. The recipe measured AP_0.7 0.68 and
-    # L2 0.43 m after 450 steps (68 s CPU), 0.63 / 0.62 m after 400 (AP_0.5 0.78 / 0.72: some
-    # objects are never found; README: Training recipe). The paper's objective as first
+    # The issue asks AP_0.7 >= 0.9 and L2 at 3 s <= 0.5 m. The recipe (constant lr + ema 0.998)
+    # measured AP_0.7 0.67, AP_0.5 0.72, L2 0.32 m after 450 steps (57 s CPU of training); the
+    # session-3 recipe (lr decay, no average) 0.68 / 0.78 / 0.43 m (68 s): some objects are
+    # never found (README: Training recipe). The paper's objective as first
     # written (alpha_t = 4, plain KL) reached AP_0.7 0.02 after 600 steps (issue 14).
     assert m["ap"]["0.7"] >= MIN_AP_07, got
     assert m["l2_m"]["3"] is not None, got
