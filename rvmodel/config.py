@@ -95,6 +95,10 @@ class LossConfig:
     # with one parameter group (centre, size, yaw) predicted and the others true, so that a
     # wrong yaw or size no longer cancels the centre's L1 corner gradient (rvmodel.loss).
     disentangle_corners: bool = False
+    # Weight of an auxiliary L1 loss on each foreground cell's t = 0 encoding (log l, log w,
+    # and the centre offset in the cell's ray frame, rvmodel.targets), added to the cell's
+    # loss l_i: a per-cell signal for where the centre lies (0: the paper's corner KL only).
+    encoding_l1: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.focal_gamma >= 0:
@@ -106,6 +110,8 @@ class LossConfig:
             raise ConfigError(f"loss.scale_weight_power: expected in [0, 1], got {self.scale_weight_power!r}")
         if not 0 <= self.cell_weight_power <= 1:
             raise ConfigError(f"loss.cell_weight_power: expected in [0, 1], got {self.cell_weight_power!r}")
+        if not self.encoding_l1 >= 0:
+            raise ConfigError(f"loss.encoding_l1: expected >= 0, got {self.encoding_l1!r}")
 
 
 @dataclass(frozen=True)

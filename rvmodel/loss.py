@@ -33,6 +33,11 @@ alpha / beta values, it sets them "using cross-validation"):
   with a 0.1 rad heading error on a 12 m bus the cross-track centre gradient falls from 0.95
   to 0.025). Held-out AP_0.5 0.023 -> 0.248 (README "Training recipe").
 * ``cell_weight_power`` p: object j weighs |cells(j)|^p (0 = the paper's 1/M sum_j; kept).
+* ``encoding_l1`` w: each foreground cell's loss l_i gains w times the L1 distance of its
+  t = 0 encoding (log l, log w, centre offset in the ray frame) to the true one. With the
+  corner KL alone the box head's per-cell centre offsets stayed near their mean for the first
+  ~1000 steps (README "Training recipe"); the L1 on the offsets gives every cell its own
+  signal from the start.
 * ``detach_future_origin``: a future step's box is its own motion added to a detached copy of
   the t = 0 centre and size (rvmodel.targets), so forecasting errors never move detections.
 * The model's scale head reads detached features (rvmodel.model), and the future steps'
@@ -53,7 +58,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
 from rvmodel.config import LossConfig
-from rvmodel.targets import CellTargets, box_corners, decode_cell_boxes, rotate
+from rvmodel.targets import CellTargets, box_corners, decode_cell_boxes, encode_cell_boxes, rotate
 
 MIN_LOG_SIGMA, MAX_LOG_SIGMA = -5.0, 5.0
 
@@ -171,6 +176,9 @@ def regression_loss_sum(box_enc: Tensor, log_sigma: Tensor, targets: CellTargets
     beta = kl.new_tensor([cfg.beta_along, cfg.beta_cross])
     valid = targets.obj_valid[obj].to(kl.dtype)  # (N, T+1)
     per_cell = ((kl * beta).sum(-1) * alpha * valid).sum(-1) / steps  # (N,)
+    if cfg.encoding_l1 > 0:  # auxiliary L1 on the t = 0 encoding: log l, log w, dx_0, dy_0
+        target_enc = encode_cell_boxes(gt[:, :1], targets.fg_xy, targets.fg_azimuth)  # (N, 6)
+        per_cell = per_cell + cfg.encoding_l1 * (enc[:, :4] - target_enc[:, :4]).abs().sum(-1)
     obj_sum = kl.new_zeros(n_obj_total).index_add(0, obj, per_cell)  # (B*M,)
     obj_cells = kl.new_zeros(n_obj_total).index_add(0, obj, torch.ones_like(per_cell))
     has = obj_cells > 0

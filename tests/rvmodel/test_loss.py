@@ -222,3 +222,20 @@ def test_disentangled_corners_are_the_plain_loss_when_only_one_group_is_wrong() 
     dis = disentangled_corner_kl(pred, ls, gt, along, cfg)
     plain, floor = corner_kl(pred, ls, gt, along, cfg), corner_kl(gt, ls, gt, along, cfg)
     torch.testing.assert_close(dis, (plain + 2 * floor) / 3)
+
+
+def test_encoding_l1_adds_the_l1_of_the_t0_encoding_per_object() -> None:
+    # Two objects, one cell each, predicted 0.5 m and 1.5 m off along x; cell azimuths are
+    # atan2(20, 10 j), so the x error splits into the ray frame's radial / tangential parts.
+    ls = torch.zeros(1, 14, 1, 2)
+    tg, enc = _targets([1, 1], [0.5, 1.5])
+    plain, n = regression_loss_sum(enc, ls, tg, LossConfig())
+    with_l1, n2 = regression_loss_sum(enc, ls, tg, LossConfig(encoding_l1=0.5))
+    assert int(n) == int(n2) == 2
+    az = tg.fg_azimuth
+    l1 = (torch.tensor([0.5, 1.5], dtype=torch.float64) * (az.cos().abs() + az.sin().abs())).sum()  # |R(-az) (e, 0)|_1
+    torch.testing.assert_close(with_l1 - plain, 0.5 * l1, rtol=1e-4, atol=1e-5)
+    exact, true_enc = _targets([1, 1], [0.0, 0.0])  # true encodings: the term vanishes
+    s0, _ = regression_loss_sum(true_enc, ls, exact, LossConfig())
+    s1, _ = regression_loss_sum(true_enc, ls, exact, LossConfig(encoding_l1=2.0))
+    torch.testing.assert_close(s0, s1, rtol=1e-5, atol=1e-5)
