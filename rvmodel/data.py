@@ -123,11 +123,15 @@ class CroppedCache:
         return {**s, "box_num_points": counts.astype(np.int32)}
 
 
+def _torch_dtype(dtype: np.dtype[Any]) -> torch.dtype:
+    return torch.from_numpy(np.empty(0, dtype)).dtype
+
+
 def _empty(shape: tuple[int, ...], dtype: np.dtype[Any]) -> torch.Tensor:
     """An uninitialised tensor; in a DataLoader worker in shared memory, as torch's default
     collate makes them (else pickling the batch copies every tensor into shared memory once
     more: 4.2 ms per dense sample, bench/bench_cache.py)."""
-    tdtype = torch.from_numpy(np.empty(0, dtype)).dtype
+    tdtype = _torch_dtype(dtype)
     if get_worker_info() is None:
         return torch.empty(shape, dtype=tdtype)
     nbytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
@@ -187,8 +191,7 @@ def batch_slots(keys: Sequence[str], B: int, shapes: dict[str, tuple[int, ...]])
     buf = _empty((total,), np.dtype(np.uint8))
     out = {}
     for k in keys:
-        dt = torch.from_numpy(np.empty(0, KEY_BY_NAME[k].numpy_dtype)).dtype
-        out[k] = buf[starts[k] : starts[k] + sizes[k]].view(dt).view((B, *shapes[k]))
+        out[k] = buf[starts[k] : starts[k] + sizes[k]].view(_torch_dtype(KEY_BY_NAME[k].numpy_dtype)).view((B, *shapes[k]))
     return out
 
 
