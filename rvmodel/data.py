@@ -39,6 +39,14 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from rvdata.contract import KEY_BY_NAME, SAMPLE_KEYS
 from rvdata.errors import ConfigError
+from rvmodel.batch_buffers import (
+    SLOT_KEY,
+    BatchBuffer,
+    BatchRing,
+    LeaseTable,
+    tail_nbytes,
+    torch_dtype,
+)
 
 log = logging.getLogger(__name__)
 
@@ -123,108 +131,70 @@ class CroppedCache:
         return {**s, "box_num_points": counts.astype(np.int32)}
 
 
-def _torch_dtype(dtype: np.dtype[Any]) -> torch.dtype:
-    return torch.from_numpy(np.empty(0, dtype)).dtype
-
-
-def _empty(shape: tuple[int, ...], dtype: np.dtype[Any]) -> torch.Tensor:
-    """An uninitialised tensor; in a DataLoader worker in shared memory, as torch's default
-    collate makes them (else pickling the batch copies every tensor into shared memory once
-    more: 4.2 ms per dense sample, bench/bench_cache.py)."""
-    tdtype = _torch_dtype(dtype)
-    if get_worker_info() is None:
-        return torch.empty(shape, dtype=tdtype)
-    nbytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
-    storage = torch.UntypedStorage._new_shared(nbytes)
-    if nbytes >= 1 << 20:
-        _populate(storage.data_ptr(), nbytes)
-    return torch.empty(0, dtype=tdtype).set_(storage).view(shape)
-
-
-_MADV_POPULATE_WRITE = 23  # Linux >= 5.14
-_madvise: Any = None
-
-
-def _populate(ptr: int, nbytes: int) -> None:
-    """Map a fresh shared-memory buffer's pages in one madvise call instead of one page
-    fault per 4 KiB page on first write; a no-op where the kernel lacks it."""
-    global _madvise
-    if _madvise is None:
-        import ctypes
-        import ctypes.util
-
-        try:
-            f = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).madvise
-            f.argtypes, f.restype = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int], ctypes.c_int
-            _madvise = f
-        except (OSError, AttributeError):
-            _madvise = False
-    if _madvise:
-        start = ptr - ptr % 4096
-        _madvise(start, nbytes + ptr - start, _MADV_POPULATE_WRITE)
-
-
-def _stack(arrays: Sequence[np.ndarray], out: torch.Tensor | None = None) -> torch.Tensor:
-    """np.stack as a tensor (``_empty``); ``out``: a tensor whose slots may already hold
-    the arrays (a sample read straight into its batch slot is not copied again)."""
-    first = arrays[0]
-    if out is None:
-        out = _empty((len(arrays), *first.shape), first.dtype)
+def _stack(arrays: Sequence[np.ndarray], out: torch.Tensor) -> torch.Tensor:
+    """np.stack into ``out`` (B, ...); arrays already in their slot (a sample read straight
+    into its batch slot) are not copied again."""
     dst = out.numpy()
     for b, a in enumerate(arrays):
         slot = dst[b]
-        if not (a.ctypes.data == slot.ctypes.data and a.strides == slot.strides and a.shape == slot.shape
-                and a.dtype == slot.dtype):
+        if a.shape != slot.shape:
+            raise ValueError(f"collate: sample {b} has shape {a.shape}, the batch {slot.shape}")
+        if not (a.ctypes.data == slot.ctypes.data and a.strides == slot.strides and a.dtype == slot.dtype):
             slot[...] = a
     return out
 
 
+def fixed_layout(K: int, H: int, W: int) -> dict[str, tuple[tuple[int, ...], np.dtype[Any]]]:
+    """Per-sample (shape, dtype) of the fixed-size batch keys, off the catalog."""
+    return {k: (KEY_BY_NAME[k].shape(K=K, H=H, W=W, M=0), KEY_BY_NAME[k].numpy_dtype) for k in FIXED_KEYS}
+
+
 def batch_slots(keys: Sequence[str], B: int, shapes: dict[str, tuple[int, ...]]) -> dict[str, torch.Tensor]:
     """Uninitialised (B, ...) tensors of the catalog dtypes for ``keys``, views of one
-    allocation (``_empty``: shared memory in a worker, so one file handed over per batch),
-    into which a reader can write each sample's arrays directly. 64-byte aligned."""
-    sizes = {k: int(np.prod((B, *shapes[k]))) * KEY_BY_NAME[k].numpy_dtype.itemsize for k in keys}
-    starts, total = {}, 0
-    for k in keys:
-        starts[k] = total
-        total += -(-sizes[k] // 64) * 64
-    buf = _empty((total,), np.dtype(np.uint8))
-    out = {}
-    for k in keys:
-        out[k] = buf[starts[k] : starts[k] + sizes[k]].view(_torch_dtype(KEY_BY_NAME[k].numpy_dtype)).view((B, *shapes[k]))
-    return out
+    allocation (shared memory in a worker), into which a reader can write each sample's
+    arrays directly. 64-byte aligned."""
+    return BatchBuffer({k: (tuple(shapes[k]), KEY_BY_NAME[k].numpy_dtype) for k in keys}, B, 0).fixed(B)
 
 
 def collate(samples: Sequence[dict[str, np.ndarray]], indices: Sequence[int] | None = None,
-            slots: dict[str, torch.Tensor] | None = None) -> dict[str, Any]:
+            slots: dict[str, torch.Tensor] | None = None, buffer: BatchBuffer | None = None) -> dict[str, Any]:
     """Stack samples into tensors; objects are padded to the batch's largest M.
 
     Adds ``object_mask`` (B, M) bool; ``box_valid`` is False on padding, ``box_class`` 0.
     ``box_id`` becomes a list (B) of lists of str (torch cannot carry str tensors);
     ``index`` (B,) int64 holds the cache index of each sample when given.
-    ``slots``: batch tensors (``batch_slots``) that become the batch's tensors of their keys;
-    arrays already in their slot are not copied.
+    Every tensor is a view of one allocation (``BatchBuffer``; shared memory in a DataLoader
+    worker: one file handed over per batch). ``buffer``: the one to fill (a stream's reused
+    buffer); ``slots``: (B, ...) tensors that become the batch's tensors of their keys.
+    Arrays already in their slot are not copied.
     """
-    slots = slots or {}
-    batch: dict[str, Any] = {k: _stack([s[k] for s in samples], slots.get(k)) for k in FIXED_KEYS}
-    M = max(1, max(len(s["boxes"]) for s in samples))
     B = len(samples)
+    M = max(1, max(len(s["boxes"]) for s in samples))
     T1 = samples[0]["box_valid"].shape[1] if samples[0]["box_valid"].ndim == 2 else 7
-    boxes = np.zeros((B, M, T1, 7), np.float32)
-    box_valid = np.zeros((B, M, T1), bool)
-    box_class = np.zeros((B, M), np.uint8)
-    nump = np.zeros((B, M), np.int32)
-    mask = np.zeros((B, M), bool)
+    specs: list[tuple[tuple[int, ...], np.dtype[Any]]] = [
+        ((B, M, T1, 7), np.dtype(np.float32)), ((B, M, T1), np.dtype(bool)), ((B, M), np.dtype(np.uint8)),
+        ((B, M), np.dtype(np.int32)), ((B, M), np.dtype(bool))]
+    if indices is not None:
+        specs.append(((B,), np.dtype(np.int64)))
+    slots = dict(slots or {})
+    if buffer is None:
+        free = [k for k in FIXED_KEYS if k not in slots]
+        buffer = BatchBuffer({k: (samples[0][k].shape, samples[0][k].dtype) for k in free}, B, tail_nbytes(specs))
+    slots = {**buffer.fixed(B), **slots}
+    batch: dict[str, Any] = {k: _stack([s[k] for s in samples], slots[k]) for k in FIXED_KEYS}
+    tail = buffer.tail(specs)
+    if tail is None:  # a reused buffer too small for this batch's objects
+        tail = [torch.zeros(shape, dtype=torch_dtype(dtype)) for shape, dtype in specs]
+    boxes, box_valid, box_class, nump, mask = (t.numpy() for t in tail[:5])
     for b, s in enumerate(samples):
         m = len(s["boxes"])
         boxes[b, :m], box_valid[b, :m] = s["boxes"], s["box_valid"]
         box_class[b, :m], nump[b, :m], mask[b, :m] = s["box_class"], s["box_num_points"], True
-    batch.update(boxes=torch.from_numpy(boxes), box_valid=torch.from_numpy(box_valid),
-                 box_class=torch.from_numpy(box_class), box_num_points=torch.from_numpy(nump),
-                 object_mask=torch.from_numpy(mask))
+    batch.update(zip(("boxes", "box_valid", "box_class", "box_num_points", "object_mask"), tail[:5], strict=True))
     batch["box_id"] = [[str(x) for x in s["box_id"]] for s in samples]
     if indices is not None:
-        batch["index"] = torch.as_tensor(np.asarray(indices, np.int64))
+        tail[5].numpy()[:] = np.asarray(indices, np.int64)
+        batch["index"] = tail[5]
     return batch
 
 
@@ -339,6 +309,11 @@ class CacheStream(IterableDataset):
         # sweep rows each worker keeps decoded (rvdata Cache.keep_sweeps; None: 2 (block + K))
         self.sweep_rows = sweep_rows
         self.epoch, self.skip = 0, 0
+        # Batch buffers reused across batches (rvmodel/batch_buffers.py): ``lease`` is the
+        # table StreamLoader shares with the workers (None: a fresh buffer every batch).
+        self.lease: torch.Tensor | None = None
+        self._ring: BatchRing | None = None
+        self._ring_pid = -1
 
     @property
     def num_samples(self) -> int:
@@ -366,16 +341,27 @@ class CacheStream(IterableDataset):
                 self._cache.keep_sweeps(self.sweep_rows if self.sweep_rows is not None
                                         else 2 * (self.block_size + self._shape[0]))
         mine = self.batches(self.epoch)[self.skip:][wid::nw]
-        direct = not self.augment_online and not 0 < self.crop_width < self._shape[2]
-        for idx in mine:
-            slots = self._slots(len(idx)) if direct else None
-            samples = [self._crop(s, int(i)) for s, i in zip(self._samples(idx, slots), idx, strict=True)]
-            yield collate(samples, (idx // (self.augment_online + 1)).tolist(), slots)
-
-    def _slots(self, B: int) -> dict[str, torch.Tensor]:
-        """The batch's image tensors, which the reader fills sample by sample (no crop)."""
+        if not mine:
+            return
+        if self._ring is None or self._ring_pid != os.getpid():
+            self._ring, self._ring_pid = BatchRing(self.lease, wid), os.getpid()
         K, H, W = self._shape
-        return batch_slots(DIRECT_KEYS, B, {k: KEY_BY_NAME[k].shape(K=K, H=H, W=W, M=0) for k in DIRECT_KEYS})
+        cropped = 0 < self.crop_width < W
+        fixed = fixed_layout(K, H, self.crop_width if cropped else W)
+        capacity = max(len(idx) for idx in mine)
+        direct = not self.augment_online and not cropped
+        for idx in mine:
+            buf = self._ring.acquire(fixed, capacity)
+            slots = buf.fixed(len(idx))
+            samples = self._samples(idx, slots if direct else None)
+            samples = [self._crop(s, int(i)) for s, i in zip(samples, idx, strict=True)]
+            batch = collate(samples, (idx // (self.augment_online + 1)).tolist(), buffer=buf)
+            if buf.tail_short:
+                self._ring.grow_tail(buf.tail_short)
+            tag = buf.slot_tag()
+            if tag is not None:  # StreamLoader pops it and frees the slot when the batch dies
+                batch[SLOT_KEY] = tag
+            yield batch
 
     def _samples(self, items: np.ndarray, slots: dict[str, torch.Tensor] | None = None
                  ) -> list[dict[str, np.ndarray]]:
@@ -385,7 +371,7 @@ class CacheStream(IterableDataset):
         v = self.augment_online + 1
         rows = [int(i) // v for i in items]
         if slots is not None:
-            arrays = {k: t.numpy() for k, t in slots.items()}
+            arrays = {k: slots[k].numpy() for k in DIRECT_KEYS}
             # point_index is not batched: one buffer per worker, reused (collate drops it)
             K, H, W = self._shape
             if self._point_index is None or len(self._point_index) < len(rows):
@@ -423,6 +409,7 @@ class CacheStream(IterableDataset):
         state["_cache"] = None  # never ship an open cache to a spawned worker
         state["_point_index"] = None
         state["_augmenter"] = None
+        state["_ring"] = None
         return state
 
 
@@ -435,12 +422,18 @@ class StreamLoader:
     mp_context: str | None = None  # "fork" / "spawn" / None (the platform default)
     epoch: int = 0
     batch: int = 0  # batches of ``epoch`` already delivered
+    # workers refill a batch's shared memory once nothing here refers to it any more
+    # (rvmodel/batch_buffers.py); False: fresh shared memory every batch
+    reuse_buffers: bool = True
 
     def __post_init__(self) -> None:
         self._it: Iterator[dict[str, Any]] | None = None
+        self._leases: LeaseTable | None = None
 
     def _start(self) -> None:
         self.stream.set_position(self.epoch, self.batch)
+        self._leases = LeaseTable(self.num_workers) if self.reuse_buffers and self.num_workers else None
+        self.stream.lease = self._leases.table if self._leases is not None else None
         loader = DataLoader(self.stream, batch_size=None, num_workers=self.num_workers,
                             pin_memory=self.num_workers > 0 and torch.cuda.is_available(),
                             multiprocessing_context=self.mp_context if self.num_workers else None)
@@ -453,6 +446,8 @@ class StreamLoader:
         while True:
             if self._it is None:
                 self._start()
+            if self._leases is not None:
+                self._leases.release_dead()
             try:
                 out = next(self._it)  # type: ignore[arg-type]
             except StopIteration:
@@ -461,7 +456,7 @@ class StreamLoader:
                 log.info("data: starting epoch %d", self.epoch)
                 continue
             self.batch += 1
-            return out
+            return self._leases.received(out) if self._leases is not None else out
 
     def state_dict(self) -> dict[str, int]:
         s = self.stream

@@ -1,0 +1,158 @@
+"""Batch buffers reused across batches (rvmodel/batch_buffers.py): a worker refills a batch's
+shared memory only once the training process holds nothing of it; batches are bit for bit
+those of fresh buffers and of collate(cache[i])."""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from rvdata import open_cache
+from rvmodel.batch_buffers import BatchBuffer, LeaseTable
+from rvmodel.data import CacheStream, StreamLoader, collate, crop_columns, fixed_layout
+
+
+def _bytes(batch: dict[str, Any]) -> dict[str, Any]:
+    """A batch as plain bytes (a deep copy that no buffer reuse can touch)."""
+    return {k: (v.dtype, tuple(v.shape), v.numpy().tobytes()) if isinstance(v, torch.Tensor) else v
+            for k, v in batch.items()}
+
+
+def _want(cache: Any, idx: list[int], crop: int = 0) -> dict[str, Any]:
+    samples = [cache[i] for i in idx]
+    if crop:
+        samples = [crop_columns(s, crop) for s in samples]
+    return _bytes(collate(samples, idx))
+
+
+class _Counting(StreamLoader):
+    """StreamLoader that counts the ring slots' batches it receives (tag -> times)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.tags: dict[tuple[int, ...], int] = {}
+
+    def _start(self) -> None:
+        super()._start()
+        leases = self._leases
+        if leases is not None:
+            received = leases.received
+
+            def counting(batch: dict[str, Any]) -> dict[str, Any]:
+                tag = batch.get("_batch_slot")
+                if tag is not None:
+                    self.tags[tuple(tag)] = self.tags.get(tuple(tag), 0) + 1
+                return received(batch)
+
+            leases.received = counting  # type: ignore[method-assign]
+
+
+@pytest.mark.parametrize(("batch", "crop", "online", "mp"), [(1, 0, 0, None), (2, 64, 1, None), (1, 0, 0, "spawn")])
+def test_reused_buffers_give_the_batches_of_fresh_ones(tiny_cache: Any, batch: int, crop: int, online: int,
+                                                       mp: str | None) -> None:
+    """Against the same stream read in-process (fresh arrays, no worker): direct reads,
+    crops and online-augmented variants (objects padded: 9-12 per sample) into refilled slots."""
+    def stream() -> CacheStream:
+        return CacheStream(tiny_cache.url, batch_size=batch, seed=2, block_size=4, crop_width=crop,
+                           augment_online=online)
+
+    n = len(stream())
+    ref = StreamLoader(stream(), num_workers=0)
+    want = [_bytes(next(ref)) for _ in range(2 * n)]
+    loader = _Counting(stream(), num_workers=1, mp_context=mp)
+    for j in range(2 * n):  # two epochs; each batch dropped at once, so its slot is refilled
+        got = next(loader)
+        assert _bytes(got) == want[j], j
+        del got
+    assert max(loader.tags.values()) > 1, loader.tags  # slots were refilled (the test is not vacuous)
+    if not crop and not online:
+        cache = open_cache(tiny_cache.url)
+        assert want == [_want(cache, np.frombuffer(w["index"][2], np.int64).tolist()) for w in want]
+
+
+def test_a_held_batch_is_never_overwritten(tiny_cache: Any) -> None:
+    """The batch held whole, a view of its images and a view of its object tail are kept
+    while the other slots are refilled, then through later epochs: none of them changes."""
+    stream = CacheStream(tiny_cache.url, batch_size=1, seed=0, block_size=2)
+    loader = _Counting(stream, num_workers=1)
+    first = next(loader)
+    want_first = _bytes(first)
+    second = next(loader)
+    features_view, boxes_view = second["features"][0, 1], second["boxes"][0]  # views only
+    want_views = features_view.clone(), boxes_view.clone()
+    del second
+    for _ in range(len(stream) - 2):  # the rest of epoch 0
+        next(loader)
+    assert max(loader.tags.values()) > 1  # other slots were refilled meanwhile
+    leases = loader._leases
+    assert leases is not None
+    assert leases.release_dead() == 2
+    for _ in range(2 * len(stream)):
+        next(loader)
+    assert _bytes(first) == want_first
+    assert torch.equal(features_view, want_views[0])
+    assert torch.equal(boxes_view, want_views[1])
+    del first
+    assert leases.release_dead() == 1  # the views hold the second batch's slot
+    del features_view
+    assert leases.release_dead() == 1
+    del boxes_view
+    assert leases.release_dead() == 0
+
+
+def test_streams_with_and_without_reuse_agree(tiny_cache: Any) -> None:
+    """Same batches in the same order with two workers, reused buffers or fresh ones, and
+    in-process; online-augmented variants included."""
+    def epoch(workers: int, reuse_buffers: bool) -> list[dict[str, Any]]:
+        stream = CacheStream(tiny_cache.url, batch_size=2, seed=5, block_size=2, augment_online=1)
+        loader = StreamLoader(stream, num_workers=workers, reuse_buffers=reuse_buffers)
+        return [_bytes(next(loader)) for _ in range(2 * len(stream))]
+
+    want = epoch(0, False)
+    assert epoch(2, True) == want
+    assert epoch(2, False) == want
+
+
+def test_collate_into_a_stale_buffer_and_one_too_small(tiny_cache: Any) -> None:
+    """A reused buffer holds the previous batch's bytes: collate overwrites every byte it
+    hands out (object padding zeroed); objects that do not fit its tail go elsewhere."""
+    cache = open_cache(tiny_cache.url)
+    samples = [cache[i] for i in (0, 6)]  # 9 and 12 objects: padding
+    want = _bytes(collate(samples, [0, 6]))
+    K, H, W = samples[0]["features"].shape[0], *samples[0]["valid"].shape[1:]
+    for tail_bytes in (1 << 16, 16):
+        buf = BatchBuffer(fixed_layout(K, H, W), 3, tail_bytes)
+        buf.tensor.fill_(0xA5)
+        got = collate(samples, [0, 6], buffer=buf)
+        assert _bytes(got) == want
+        in_buffer = np.shares_memory(got["boxes"].numpy(), buf.tensor.numpy())
+        assert in_buffer == (tail_bytes > 16)
+        assert (buf.tail_short > tail_bytes) == (not in_buffer)  # what the ring grows its slots to
+    assert np.shares_memory(got["features"].numpy(), buf.tensor.numpy())
+
+
+def test_lease_table_frees_a_slot_only_when_its_storage_dies() -> None:
+    """The training side's bookkeeping on its own: a batch not found in torch's IPC cache
+    (not from a worker) is never freed; batches without a tag pass through."""
+    leases = LeaseTable(num_workers=1)
+    leases.table.fill_(1)
+    plain = {"x": torch.zeros(2)}
+    assert leases.received(plain) is plain
+    assert leases.release_dead() == 0
+    tagged = {"x": torch.zeros(2), "_batch_slot": (0, 3, -1, -1)}  # no such shared file
+    assert "_batch_slot" not in leases.received(tagged)
+    leases.release_dead()
+    assert leases.table.tolist() == [[1] * leases.table.shape[1]]
+
+
+def test_many_batches_held_fall_back_to_fresh_buffers(tiny_cache: Any) -> None:
+    """Every batch of two epochs held at once (more than the ring's slots): all intact."""
+    cache = open_cache(tiny_cache.url)
+    stream = CacheStream(tiny_cache.url, batch_size=1, seed=3)
+    held = list(itertools.islice(StreamLoader(stream, num_workers=1), 2 * len(stream)))
+    for batch in held:
+        assert _bytes(batch) == _want(cache, batch["index"].tolist())
