@@ -14,11 +14,12 @@ and read at random, full samples, in interleaved rounds so that load on this sha
 machine hits every method alike. zarr-python's default read path (Cache.read_zarr) reads
 the default cache; the fast path also reads it from a moto S3 server on 127.0.0.1 (in
 its own process, then in-process as the test fixture runs it).
-Streaming (issue 16): CacheStream with one DataLoader worker against the same batches read
-from the npz files by the same DataLoader machinery (one worker, same collate: the target's
-baseline, bench/README.md) and against the npz loop (np.load per sample in the reading
-process, no hand-over), samples/s of wall time after the first batch, in interleaved
-rounds; the CPU time per sample of each way of reading in one process is printed beside it.
+Streaming (issue 16): CacheStream with one DataLoader worker (its batch buffers reused, as
+StreamLoader runs it, and fresh per batch) against the same batches read from the npz files
+by the same DataLoader machinery (one worker, same collate: the target's baseline,
+bench/README.md) and against the npz loop (np.load per sample in the reading process, no
+hand-over), samples/s of wall time after the first batch, in interleaved rounds; the CPU
+time per sample of each way of reading in one process is printed beside it.
 Ratios are against npz measured in the same run. No timing is asserted anywhere.
 """
 
@@ -175,9 +176,11 @@ def timed_rounds(methods: dict[str, Callable[[int], Any]], n: int, reads: int, r
     return {name: per * rounds / s for name, s in spent.items()}
 
 
-def stream_rates(url: str, npz: list[str], *, batch_size: int, rounds: int, workers: int = 1) -> dict[str, float]:
-    """samples/s (wall, after the first batch) of one epoch of CacheStream and of the same
-    batches read from npz files, both through a DataLoader with ``workers`` workers."""
+def stream_rates(url: str, npz: list[str], *, batch_size: int, rounds: int, workers: int = 1
+                 ) -> dict[str, tuple[float, float]]:
+    """(samples/s of wall time, worker CPU ms per sample), both after the first batch, of one
+    epoch of CacheStream and of the same batches read from npz files, both through a
+    DataLoader with ``workers`` workers; medians over ``rounds``."""
     from torch.utils.data import DataLoader, IterableDataset
 
     from rvmodel.data import CacheStream, StreamLoader, collate
@@ -194,26 +197,37 @@ def stream_rates(url: str, npz: list[str], *, batch_size: int, rounds: int, work
             for idx in self.batches[wid::nw]:
                 yield collate([read_npz(npz[int(i)]) for i in idx], idx.tolist())
 
-    def epoch(make: Callable[[], Any], n_batches: int) -> float:
+    def worker_cpu(loader: Any) -> float:
+        """CPU seconds the (first) worker process has used so far (Linux /proc)."""
+        dl = getattr(loader, "_it", loader)  # StreamLoader wraps the DataLoader iterator
+        with open(f"/proc/{dl._workers[0].pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def epoch(make: Callable[[], Any], n_batches: int) -> tuple[float, float]:
+        """-> (samples/s of wall time, worker CPU ms per sample), after the first batch."""
         it = iter(make())
         next(it)  # worker started, first batch delivered
-        t = time.perf_counter()
+        w0, t = worker_cpu(it), time.perf_counter()
         got = sum(len(next(it)["index"]) for _ in range(n_batches - 1))
-        return got / (time.perf_counter() - t)
+        dt, w1 = time.perf_counter() - t, worker_cpu(it)
+        return got / dt, (w1 - w0) / got * 1e3
 
     stream = CacheStream(url, batch_size=batch_size, seed=0)
     batches = stream.batches(0)
     methods = {
         f"CacheStream, {workers} worker": lambda: StreamLoader(CacheStream(url, batch_size=batch_size, seed=0),
                                                                num_workers=workers),
+        "  same, fresh buffers per batch": lambda: StreamLoader(CacheStream(url, batch_size=batch_size, seed=0),
+                                                                num_workers=workers, reuse_buffers=False),
         f"npz via DataLoader, {workers} worker": lambda: DataLoader(NpzStream(batches), batch_size=None,
                                                                     num_workers=workers),
     }
-    rates: dict[str, list[float]] = {k: [] for k in methods}
+    rates: dict[str, list[tuple[float, float]]] = {k: [] for k in methods}
     for _ in range(rounds):
         for name, make in methods.items():
             rates[name].append(epoch(make, len(batches)))
-    return {k: float(np.median(v)) for k, v in rates.items()}
+    return {k: (float(np.median([r for r, _ in v])), float(np.median([c for _, c in v]))) for k, v in rates.items()}
 
 
 def stream_cpu(url: str, npz: list[str], *, batch_size: int, rounds: int) -> dict[str, float]:
@@ -359,13 +373,15 @@ def main(argv: list[str] | None = None) -> None:
             print(f"\nStreaming, default cache, batch {args.batch}, one epoch of {n} samples per round, "
                   f"median of {args.stream_rounds} rounds (load average {load:.1f}; reading process CPU "
                   f"{time.process_time() - t_cpu:.1f} s)")
-            like = srates["npz via DataLoader, 1 worker"]
+            like, like_ms = srates["npz via DataLoader, 1 worker"]
             print("  target (issue 16, bench/README.md): CacheStream >= 2x the same batches of the npz files "
                   "through the same one-worker DataLoader and collate (like for like: both pay the hand-over)")
-            print(f"  {'method':36s} {'samples/s':>10s} {'x npz DataLoader':>16s} {'x npz loop':>10s}")
+            print(f"  {'method':36s} {'samples/s':>10s} {'x npz DataLoader':>16s} {'x npz loop':>10s} "
+                  f"{'worker CPU ms/sample':>21s}")
             print(f"  {'npz loop (np.load, random reads)':36s} {loop:10.1f} {loop / like:16.2f} {1.0:10.2f}")
-            for label, r in srates.items():
-                print(f"  {label:36s} {r:10.1f} {r / like:16.2f} {r / loop:10.2f}")
+            for label, (r, ms) in srates.items():
+                print(f"  {label:36s} {r:10.1f} {r / like:16.2f} {r / loop:10.2f} "
+                      f"{ms:8.2f} ({like_ms / ms:4.2f}x fewer)")
             cpu = stream_cpu(caches["rvcache default"], npz, batch_size=args.batch, rounds=args.stream_rounds)
             base_ms = cpu["np.load loop (stream order)"]
             print(f"  CPU per sample in one process, best of {args.stream_rounds} rounds:")

@@ -6,7 +6,8 @@ Same real samples as bench_cache (rvdata.synth -> SampleBuilder), written as the
 cache and as one .npz per sample. Prints CPU ms per sample, interleaved rounds in one
 process: np.load, cache[i], its read part (no derivation) and derive_sample alone (compiled
 loops and numpy passes); then cProfile's top functions of cache[i] and of the stream as a
-DataLoader worker runs it (shared-memory batches; run here in one process). No timing is
+DataLoader worker runs it (shared-memory batches, fresh per batch and reused as
+StreamLoader's workers reuse them; run here in one process, so without the hand-over). No timing is
 asserted anywhere.
 """
 
@@ -68,6 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     torch.set_num_threads(1)
+    import rvmodel.batch_buffers as batch_buffers
     import rvmodel.data as data
     from bench.bench_cache import make_samples, read_npz, write_npz
     from rvdata import derive
@@ -111,18 +113,34 @@ def main(argv: list[str] | None = None) -> None:
         print("\ncProfile of cache[i]:")
         print(_top(lambda: [cache[int(i)] for i in order[:100]], 100, args.top))
 
-        stream = data.CacheStream(url, batch_size=8, seed=0)
-        real = data.get_worker_info
-        data.get_worker_info = lambda: types.SimpleNamespace(id=0, num_workers=1)  # type: ignore[assignment,return-value]
+        def worker_epoch(stream: Any, reuse: bool) -> int:
+            """One epoch as a DataLoader worker runs it; ``reuse``: slots freed as each batch
+            is dropped (what StreamLoader does once the training process lets go of one)."""
+            n = 0
+            for batch in iter(stream):
+                n += len(batch["index"])
+                del batch
+                if reuse:
+                    stream.lease.zero_()
+            return n
+
+        real = data.get_worker_info, batch_buffers.get_worker_info
+        fake = lambda: types.SimpleNamespace(id=0, num_workers=1)  # noqa: E731
+        data.get_worker_info = batch_buffers.get_worker_info = fake  # type: ignore[assignment]
         try:
-            list(iter(stream))
-            t = time.process_time()
-            list(iter(stream))
-            ms = (time.process_time() - t) / stream.num_samples * 1e3
-            print(f"\nCacheStream as a DataLoader worker runs it (shared-memory batches): {ms:.2f} CPU ms per sample")
-            print(_top(lambda: list(iter(stream)), stream.num_samples, args.top))
+            for reuse in (False, True):
+                stream = data.CacheStream(url, batch_size=8, seed=0)
+                if reuse:
+                    stream.lease = torch.zeros((1, batch_buffers.RING_SLOTS), dtype=torch.int8)
+                worker_epoch(stream, reuse)
+                t = time.process_time()
+                worker_epoch(stream, reuse)
+                ms = (time.process_time() - t) / stream.num_samples * 1e3
+                how = "batch buffers reused" if reuse else "fresh shared memory per batch"
+                print(f"\nCacheStream as a DataLoader worker runs it ({how}): {ms:.2f} CPU ms per sample")
+                print(_top(lambda: worker_epoch(stream, reuse), stream.num_samples, args.top))  # noqa: B023
         finally:
-            data.get_worker_info = real  # type: ignore[assignment]
+            data.get_worker_info, batch_buffers.get_worker_info = real  # type: ignore[assignment]
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -82,10 +82,13 @@ def crop_start(W: int, width: int, center_azimuth_deg: float) -> int:
     return int(np.clip(center - width // 2, 0, W - width))
 
 
-def crop_columns(sample: dict[str, np.ndarray], width: int, start: int | None = None) -> dict[str, np.ndarray]:
+def crop_columns(sample: dict[str, np.ndarray], width: int, start: int | None = None,
+                 out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Keep ``width`` columns [start, start + width) of every image (default: centred on
     azimuth 0, i.e. column W/2; see ``crop_start``), remapping warp/current indices; links
-    leaving the crop become -1 and objects keep their boxes (the cells outside are simply gone)."""
+    leaving the crop become -1 and objects keep their boxes (the cells outside are simply gone).
+    ``out``: arrays of the cropped shapes to write some keys into (a stream's batch slots);
+    the others are new arrays."""
     W = sample["valid"].shape[-1]
     if width <= 0 or width >= W:
         return sample
@@ -93,15 +96,27 @@ def crop_columns(sample: dict[str, np.ndarray], width: int, start: int | None = 
     if not 0 <= c0 <= W - width:
         raise ConfigError(f"crop: start {c0} with width {width} does not fit in {W} columns")
     cols = slice(c0, c0 + width)
-    out = dict(sample)
+    out = dict(out or {})
+    res = dict(sample)
     for key in IMAGE_KEYS:
-        out[key] = np.ascontiguousarray(sample[key][..., cols])
+        if key not in sample:  # the stream drops point_index (not batched)
+            continue
+        if key in out:
+            np.copyto(out[key], sample[key][..., cols])
+            res[key] = out[key]
+        else:
+            res[key] = np.ascontiguousarray(sample[key][..., cols])
     for key in CELL_INDEX_KEYS:
         idx = sample[key][..., cols]  # (K-1, H, width) flat index into the full H*W source
         row, col = np.divmod(idx, W)
         inside = (idx >= 0) & (col >= c0) & (col < c0 + width)
-        out[key] = np.where(inside, row * width + (col - c0), -1).astype(np.int32)
-    return out
+        if key in out:
+            out[key].fill(-1)
+            np.copyto(out[key], row * width + (col - c0), where=inside, casting="same_kind")
+            res[key] = out[key]
+        else:
+            res[key] = np.where(inside, row * width + (col - c0), -1).astype(np.int32)
+    return res
 
 
 class CroppedCache:
@@ -305,7 +320,7 @@ class CacheStream(IterableDataset):
         del cache
         self._cache: Any = None
         self._cache_pid = -1
-        self._point_index: np.ndarray | None = None
+        self._scratch: dict[str, np.ndarray] | None = None  # per worker (see _samples)
         # sweep rows each worker keeps decoded (rvdata Cache.keep_sweeps; None: 2 (block + K))
         self.sweep_rows = sweep_rows
         self.epoch, self.skip = 0, 0
@@ -354,7 +369,10 @@ class CacheStream(IterableDataset):
             buf = self._ring.acquire(fixed, capacity)
             slots = buf.fixed(len(idx))
             samples = self._samples(idx, slots if direct else None)
-            samples = [self._crop(s, int(i)) for s, i in zip(samples, idx, strict=True)]
+            if cropped:  # cropped straight into the batch's slots
+                views = {k: slots[k].numpy() for k in (*IMAGE_KEYS, *CELL_INDEX_KEYS) if k in slots}
+                samples = [self._crop(s, int(i), {k: a[b] for k, a in views.items()})
+                           for b, (s, i) in enumerate(zip(samples, idx, strict=True))]
             batch = collate(samples, (idx // (self.augment_online + 1)).tolist(), buffer=buf)
             if buf.tail_short:
                 self._ring.grow_tail(buf.tail_short)
@@ -370,17 +388,19 @@ class CacheStream(IterableDataset):
         augment_online, variants re-projected from variant 0."""
         v = self.augment_online + 1
         rows = [int(i) // v for i in items]
+        # Full-width arrays the reader writes into: the batch's slots (uncropped, not
+        # augmented) or this worker's scratch, reused batch after batch (collate or the crop
+        # copies out of it); point_index is not batched (collate drops it): scratch too.
+        K, H, W = self._shape
+        if self._scratch is None or len(self._scratch["point_index"]) < len(rows):
+            keys = ("point_index",) if slots is not None else ("point_index", *DIRECT_KEYS)
+            self._scratch = {k: np.empty((len(rows), *KEY_BY_NAME[k].shape(K=K, H=H, W=W, M=0)),
+                                         KEY_BY_NAME[k].numpy_dtype) for k in keys}
+        arrays = dict(self._scratch)
         if slots is not None:
-            arrays = {k: slots[k].numpy() for k in DIRECT_KEYS}
-            # point_index is not batched: one buffer per worker, reused (collate drops it)
-            K, H, W = self._shape
-            if self._point_index is None or len(self._point_index) < len(rows):
-                self._point_index = np.empty((len(rows), K, H, W), np.int32)
-            arrays["point_index"] = self._point_index
-            samples = list(self._cache.read_many(rows, out=[{k: a[b] for k, a in arrays.items()}
-                                                            for b in range(len(rows))]))
-        else:
-            samples = list(self._cache.read_many(rows))
+            arrays.update({k: slots[k].numpy() for k in DIRECT_KEYS})
+        samples = list(self._cache.read_many(rows, out=[{k: a[b] for k, a in arrays.items()}
+                                                        for b in range(len(rows))]))
         if not self.augment_online:
             return samples
         for j, item in enumerate(items):
@@ -394,7 +414,8 @@ class CacheStream(IterableDataset):
                 samples[j] = self._augmenter(samples[j], scene, frame_id, variant)
         return samples
 
-    def _crop(self, sample: dict[str, np.ndarray], index: int) -> dict[str, np.ndarray]:
+    def _crop(self, sample: dict[str, np.ndarray], index: int,
+              out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         W = sample["valid"].shape[-1]
         if not 0 < self.crop_width < W:
             return sample
@@ -402,12 +423,13 @@ class CacheStream(IterableDataset):
         if self.crop_jitter_deg > 0:
             rng = np.random.default_rng([self.seed, self.epoch, index])
             center += float(rng.uniform(-self.crop_jitter_deg, self.crop_jitter_deg))
-        return crop_columns(sample, self.crop_width, crop_start(W, self.crop_width, center))
+        sample = {k: v for k, v in sample.items() if k != "point_index"}  # not batched
+        return crop_columns(sample, self.crop_width, crop_start(W, self.crop_width, center), out)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_cache"] = None  # never ship an open cache to a spawned worker
-        state["_point_index"] = None
+        state["_scratch"] = None
         state["_augmenter"] = None
         state["_ring"] = None
         return state
