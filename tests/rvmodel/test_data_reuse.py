@@ -156,3 +156,19 @@ def test_many_batches_held_fall_back_to_fresh_buffers(tiny_cache: Any) -> None:
     held = list(itertools.islice(StreamLoader(stream, num_workers=1), 2 * len(stream)))
     for batch in held:
         assert _bytes(batch) == _want(cache, batch["index"].tolist())
+
+
+def test_crop_into_given_arrays_matches_the_plain_crop(tiny_cache: Any) -> None:
+    """crop_columns(out=): stale arrays of the cropped shapes end with the plain crop's bits."""
+    sample = open_cache(tiny_cache.url)[5]
+    want = crop_columns(sample, 100, 900)
+    keys = ("features", "valid", "warp_index", "current_index", "cell_instance")
+    out = {k: np.full_like(want[k], 7) for k in keys}
+    got = crop_columns(sample, 100, 900, out=out)
+    assert got.keys() == want.keys()
+    for k in want:
+        assert got[k].dtype == want[k].dtype, k
+        assert got[k].tobytes() == want[k].tobytes(), k
+    assert all(got[k] is out[k] for k in keys)
+    assert np.any(want["warp_index"] == -1)
+    assert np.any(want["warp_index"] >= 0)
