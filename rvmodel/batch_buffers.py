@@ -101,7 +101,7 @@ class BatchBuffer:
 
     def __init__(self, fixed: dict[str, tuple[tuple[int, ...], np.dtype[Any]]], capacity: int,
                  tail_bytes: int, slot: tuple[int, int] | None = None) -> None:
-        self.layout = (tuple((k, s, np.dtype(d).str) for k, (s, d) in fixed.items()), int(capacity))
+        self.layout = _layout(fixed, capacity)
         self.capacity, self.tail_bytes, self.slot = int(capacity), int(tail_bytes), slot
         self._fixed: dict[str, tuple[int, tuple[int, ...], np.dtype[Any]]] = {}
         total = 0
@@ -161,7 +161,6 @@ class BatchRing:
         self._worker = worker
         self._bufs: list[BatchBuffer | None] = [None] * (len(self._lease) if self._lease is not None else 0)
         self.tail_bytes = 1 << 16  # grows when a batch's objects do not fit (``grow_tail``)
-        self.reused = 0  # batches written into a buffer that carried an earlier batch
 
     def acquire(self, fixed: dict[str, tuple[tuple[int, ...], np.dtype[Any]]], capacity: int) -> BatchBuffer:
         """A free slot's buffer (marked taken), else a one-off buffer."""
@@ -170,10 +169,8 @@ class BatchRing:
                 if self._lease[s] != 0:
                     continue
                 self._lease[s] = 1
-                if buf is None or not _fits(buf, fixed, capacity, self.tail_bytes):
+                if buf is None or buf.layout != _layout(fixed, capacity) or buf.tail_bytes < self.tail_bytes:
                     buf = self._bufs[s] = BatchBuffer(fixed, capacity, self.tail_bytes, (self._worker, s))
-                else:
-                    self.reused += 1
                 return buf
         return BatchBuffer(fixed, capacity, self.tail_bytes)
 
@@ -182,10 +179,8 @@ class BatchRing:
         self.tail_bytes = max(self.tail_bytes, 2 * nbytes)
 
 
-def _fits(buf: BatchBuffer, fixed: dict[str, tuple[tuple[int, ...], np.dtype[Any]]], capacity: int,
-          tail_bytes: int) -> bool:
-    want = (tuple((k, tuple(s), np.dtype(d).str) for k, (s, d) in fixed.items()), int(capacity))
-    return buf.layout == want and buf.tail_bytes >= tail_bytes
+def _layout(fixed: dict[str, tuple[tuple[int, ...], np.dtype[Any]]], capacity: int) -> tuple[Any, ...]:
+    return (tuple((k, tuple(s), np.dtype(d).str) for k, (s, d) in fixed.items()), int(capacity))
 
 
 def tail_nbytes(specs: Sequence[tuple[tuple[int, ...], np.dtype[Any]]]) -> int:
