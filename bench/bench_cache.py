@@ -18,8 +18,10 @@ Streaming (issue 16): CacheStream with one DataLoader worker (its batch buffers 
 StreamLoader runs it, and fresh per batch) against the same batches read from the npz files
 by the same DataLoader machinery (one worker, same collate: the target's baseline,
 bench/README.md) and against the npz loop (np.load per sample in the reading process, no
-hand-over), samples/s of wall time after the first batch, in interleaved rounds; the CPU
-time per sample of each way of reading in one process is printed beside it.
+hand-over): each loader runs several epochs in one DataLoader iteration, and samples/s of
+wall time are printed for its first epoch (after the first batch: the warm-up) and its
+later ones (steady state) apart, in interleaved rounds; the CPU time per sample of each way
+of reading in one process is printed beside it.
 Ratios are against npz measured in the same run. No timing is asserted anywhere.
 """
 
@@ -32,6 +34,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLOSC_
 
 import argparse  # noqa: E402
 import io  # noqa: E402
+import itertools  # noqa: E402
 import shutil  # noqa: E402
 import tarfile  # noqa: E402
 import tempfile  # noqa: E402
@@ -176,11 +179,14 @@ def timed_rounds(methods: dict[str, Callable[[int], Any]], n: int, reads: int, r
     return {name: per * rounds / s for name, s in spent.items()}
 
 
-def stream_rates(url: str, npz: list[str], *, batch_size: int, rounds: int, workers: int = 1
-                 ) -> dict[str, tuple[float, float]]:
-    """(samples/s of wall time, worker CPU ms per sample), both after the first batch, of one
-    epoch of CacheStream and of the same batches read from npz files, both through a
-    DataLoader with ``workers`` workers; medians over ``rounds``."""
+def stream_rates(url: str, npz: list[str], *, batch_size: int, rounds: int, epochs: int, workers: int = 1
+                 ) -> dict[str, tuple[float, float, float, float]]:
+    """Per way of streaming, medians over ``rounds`` of a new loader running ``epochs``
+    epochs: (samples/s of wall time, worker CPU ms per sample) of its first epoch after its
+    first batch (the warm-up: a worker's first batches allocate its buffers), then of its
+    later epochs (steady state). CacheStream through StreamLoader (one DataLoader iteration
+    for every epoch), and the same batches of the same epochs read from npz files by one
+    DataLoader iteration with ``workers`` workers and the same collate."""
     from torch.utils.data import DataLoader, IterableDataset
 
     from rvmodel.data import CacheStream, StreamLoader, collate
@@ -204,17 +210,23 @@ def stream_rates(url: str, npz: list[str], *, batch_size: int, rounds: int, work
             fields = f.read().rsplit(")", 1)[1].split()
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
-    def epoch(make: Callable[[], Any], n_batches: int) -> tuple[float, float]:
-        """-> (samples/s of wall time, worker CPU ms per sample), after the first batch."""
+    def run(make: Callable[[], Any]) -> tuple[float, float, float, float]:
         it = iter(make())
         next(it)  # worker started, first batch delivered
-        w0, t = worker_cpu(it), time.perf_counter()
-        got = sum(len(next(it)["index"]) for _ in range(n_batches - 1))
-        dt, w1 = time.perf_counter() - t, worker_cpu(it)
-        return got / dt, (w1 - w0) / got * 1e3
+        marks = [(time.perf_counter(), worker_cpu(it), 0)]
+        for n_batches in (per_epoch - 1, (epochs - 1) * per_epoch):
+            got = sum(len(next(it)["index"]) for _ in range(n_batches))
+            marks.append((time.perf_counter(), worker_cpu(it), got))
+        if hasattr(it, "close"):
+            it.close()
+        out: list[float] = []
+        for (t0, c0, _), (t1, c1, got) in itertools.pairwise(marks):
+            out += [got / (t1 - t0), (c1 - c0) / got * 1e3]
+        return out[0], out[1], out[2], out[3]
 
     stream = CacheStream(url, batch_size=batch_size, seed=0)
-    batches = stream.batches(0)
+    per_epoch = len(stream)
+    batches = [b for e in range(epochs) for b in stream.batches(e)]
     methods = {
         f"CacheStream, {workers} worker": lambda: StreamLoader(CacheStream(url, batch_size=batch_size, seed=0),
                                                                num_workers=workers),
@@ -223,11 +235,11 @@ def stream_rates(url: str, npz: list[str], *, batch_size: int, rounds: int, work
         f"npz via DataLoader, {workers} worker": lambda: DataLoader(NpzStream(batches), batch_size=None,
                                                                     num_workers=workers),
     }
-    rates: dict[str, list[tuple[float, float]]] = {k: [] for k in methods}
+    rates: dict[str, list[tuple[float, float, float, float]]] = {k: [] for k in methods}
     for _ in range(rounds):
         for name, make in methods.items():
-            rates[name].append(epoch(make, len(batches)))
-    return {k: (float(np.median([r for r, _ in v])), float(np.median([c for _, c in v]))) for k, v in rates.items()}
+            rates[name].append(run(make))
+    return {k: tuple(float(np.median([r[j] for r in v])) for j in range(4)) for k, v in rates.items()}  # type: ignore[misc]
 
 
 def stream_cpu(url: str, npz: list[str], *, batch_size: int, rounds: int) -> dict[str, float]:
@@ -304,6 +316,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--stores", default="derive-all,+offsets,store-all",
                     help="which derived arrays the caches store: derive-all, +offsets, store-all, default")
     ap.add_argument("--stream-rounds", type=int, default=3)
+    ap.add_argument("--stream-epochs", type=int, default=4,
+                    help="epochs per loader: the first (warm-up) and the later ones (steady state) apart")
     ap.add_argument("--batch", type=int, default=8, help="stream batch size")
     ap.add_argument("--keep", help="work folder to keep (default: a temp folder, removed)")
     args = ap.parse_args(argv)
@@ -368,20 +382,27 @@ def main(argv: list[str] | None = None) -> None:
         if not args.no_stream:
             load = os.getloadavg()[0]
             t_cpu = time.process_time()
-            srates = stream_rates(caches["rvcache default"], npz, batch_size=args.batch, rounds=args.stream_rounds)
+            srates = stream_rates(caches["rvcache default"], npz, batch_size=args.batch, rounds=args.stream_rounds,
+                                  epochs=args.stream_epochs)
             loop = rates["npz (np.load)"]
-            print(f"\nStreaming, default cache, batch {args.batch}, one epoch of {n} samples per round, "
-                  f"median of {args.stream_rounds} rounds (load average {load:.1f}; reading process CPU "
-                  f"{time.process_time() - t_cpu:.1f} s)")
-            like, like_ms = srates["npz via DataLoader, 1 worker"]
+            per_epoch = -(-n // args.batch)
+            print(f"\nStreaming, default cache, batch {args.batch}: a new loader per round runs "
+                  f"{args.stream_epochs} epochs of {n} samples ({per_epoch} batches); median of "
+                  f"{args.stream_rounds} rounds (load average {load:.1f} before, {os.getloadavg()[0]:.1f} after; "
+                  f"reading process CPU {time.process_time() - t_cpu:.1f} s)")
+            like = srates["npz via DataLoader, 1 worker"]
             print("  target (issue 16, bench/README.md): CacheStream >= 2x the same batches of the npz files "
                   "through the same one-worker DataLoader and collate (like for like: both pay the hand-over)")
-            print(f"  {'method':36s} {'samples/s':>10s} {'x npz DataLoader':>16s} {'x npz loop':>10s} "
-                  f"{'worker CPU ms/sample':>21s}")
-            print(f"  {'npz loop (np.load, random reads)':36s} {loop:10.1f} {loop / like:16.2f} {1.0:10.2f}")
-            for label, (r, ms) in srates.items():
-                print(f"  {label:36s} {r:10.1f} {r / like:16.2f} {r / loop:10.2f} "
-                      f"{ms:8.2f} ({like_ms / ms:4.2f}x fewer)")
+            print("  first epoch: after the loader's first batch (warm-up: the worker's first batches allocate "
+                  f"its buffers); later epochs: epochs 2-{args.stream_epochs} (steady state)")
+            print(f"  {'':36s} {'first epoch':>29s}   {'later epochs':>29s}")
+            print(f"  {'method':36s} {'samples/s':>10s} {'x npz DL':>8s} {'CPU ms':>9s}   "
+                  f"{'samples/s':>10s} {'x npz DL':>8s} {'CPU ms':>9s}  (CPU: the worker's, per sample)")
+            print(f"  {'npz loop (np.load, random reads)':36s} {loop:10.1f} {loop / like[0]:8.2f} {'':9s}   "
+                  f"{loop:10.1f} {loop / like[2]:8.2f}")
+            for label, (r0, ms0, r1, ms1) in srates.items():
+                print(f"  {label:36s} {r0:10.1f} {r0 / like[0]:8.2f} {ms0:9.2f}   {r1:10.1f} {r1 / like[2]:8.2f} "
+                      f"{ms1:9.2f}")
             cpu = stream_cpu(caches["rvcache default"], npz, batch_size=args.batch, rounds=args.stream_rounds)
             base_ms = cpu["np.load loop (stream order)"]
             print(f"  CPU per sample in one process, best of {args.stream_rounds} rounds:")

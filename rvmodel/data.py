@@ -21,6 +21,12 @@ batch list. A restarted loader skips the consumed batches without reading them a
 delivers the identical remaining order. Workers open the cache lazily (fork and spawn
 safe); batches are collated in the workers.
 
+Epochs: ``StreamLoader`` runs one endless DataLoader iteration from its position (the
+stream goes on into the next epochs), so its workers, their decoded sweep rows and their
+reused batch buffers live through the whole run, with no pause at an epoch's end. The
+dealing to workers counts batches from the position across epochs: the DataLoader asks
+worker t mod n_workers for the t-th batch, whatever epoch it belongs to.
+
 Notation: B: batch, K: sweeps, H x W: range image, M: objects (padded per batch).
 """
 
@@ -324,6 +330,7 @@ class CacheStream(IterableDataset):
         # sweep rows each worker keeps decoded (rvdata Cache.keep_sweeps; None: 2 (block + K))
         self.sweep_rows = sweep_rows
         self.epoch, self.skip = 0, 0
+        self.endless = False  # iterate on into the next epochs (StreamLoader's use)
         # Batch buffers reused across batches (rvmodel/batch_buffers.py): ``lease`` is the
         # table StreamLoader shares with the workers (None: a fresh buffer every batch).
         self.lease: torch.Tensor | None = None
@@ -334,9 +341,10 @@ class CacheStream(IterableDataset):
     def num_samples(self) -> int:
         return len(self.indices)
 
-    def set_position(self, epoch: int, skip_batches: int = 0) -> None:
-        """Next iteration serves ``epoch`` from its batch ``skip_batches`` on."""
-        self.epoch, self.skip = int(epoch), int(skip_batches)
+    def set_position(self, epoch: int, skip_batches: int = 0, *, endless: bool = False) -> None:
+        """Next iteration serves ``epoch`` from its batch ``skip_batches`` on; ``endless``:
+        then every later epoch in turn (else it ends with ``epoch``)."""
+        self.epoch, self.skip, self.endless = int(epoch), int(skip_batches), bool(endless)
 
     def batches(self, epoch: int) -> list[np.ndarray]:
         order = epoch_order(self.indices, self.parts, seed=self.seed, epoch=epoch,
@@ -355,23 +363,21 @@ class CacheStream(IterableDataset):
             if hasattr(self._cache, "keep_sweeps"):  # a block's frames share their sweeps
                 self._cache.keep_sweeps(self.sweep_rows if self.sweep_rows is not None
                                         else 2 * (self.block_size + self._shape[0]))
-        mine = self.batches(self.epoch)[self.skip:][wid::nw]
-        if not mine:
-            return
         if self._ring is None or self._ring_pid != os.getpid():
             self._ring, self._ring_pid = BatchRing(self.lease, wid), os.getpid()
         K, H, W = self._shape
         cropped = 0 < self.crop_width < W
         fixed = fixed_layout(K, H, self.crop_width if cropped else W)
-        capacity = max(len(idx) for idx in mine)
+        # one layout for every batch of every epoch (sizes depend on the position only)
+        capacity = max(len(idx) for idx in self.batches(self.epoch))
         direct = not self.augment_online and not cropped
-        for idx in mine:
+        for epoch, idx in self._mine(wid, nw):
             buf = self._ring.acquire(fixed, capacity)
             slots = buf.fixed(len(idx))
             samples = self._samples(idx, slots if direct else None)
             if cropped:  # cropped straight into the batch's slots
                 views = {k: slots[k].numpy() for k in (*IMAGE_KEYS, *CELL_INDEX_KEYS) if k in slots}
-                samples = [self._crop(s, int(i), {k: a[b] for k, a in views.items()})
+                samples = [self._crop(s, int(i), epoch, {k: a[b] for k, a in views.items()})
                            for b, (s, i) in enumerate(zip(samples, idx, strict=True))]
             batch = collate(samples, (idx // (self.augment_online + 1)).tolist(), buffer=buf)
             if buf.tail_short:
@@ -380,6 +386,20 @@ class CacheStream(IterableDataset):
             if tag is not None:  # StreamLoader pops it and frees the slot when the batch dies
                 batch[SLOT_KEY] = tag
             yield batch
+
+    def _mine(self, wid: int, nw: int) -> Iterator[tuple[int, np.ndarray]]:
+        """(epoch, batch) of worker ``wid`` of ``nw``: the t-th batch from the position on
+        (t = 0, 1, ... through this epoch and, if ``endless``, the next ones) when t % nw == wid."""
+        epoch, skip, t = self.epoch, self.skip, 0
+        while True:
+            batches = self.batches(epoch)
+            for idx in batches[skip:]:
+                if t % nw == wid:
+                    yield epoch, idx
+                t += 1
+            if not self.endless:
+                return
+            epoch, skip = epoch + 1, 0
 
     def _samples(self, items: np.ndarray, slots: dict[str, torch.Tensor] | None = None
                  ) -> list[dict[str, np.ndarray]]:
@@ -414,14 +434,14 @@ class CacheStream(IterableDataset):
                 samples[j] = self._augmenter(samples[j], scene, frame_id, variant)
         return samples
 
-    def _crop(self, sample: dict[str, np.ndarray], index: int,
+    def _crop(self, sample: dict[str, np.ndarray], index: int, epoch: int,
               out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         W = sample["valid"].shape[-1]
         if not 0 < self.crop_width < W:
             return sample
         center = self.crop_center_deg
         if self.crop_jitter_deg > 0:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
+            rng = np.random.default_rng([self.seed, epoch, index])
             center += float(rng.uniform(-self.crop_jitter_deg, self.crop_jitter_deg))
         sample = {k: v for k, v in sample.items() if k != "point_index"}  # not batched
         return crop_columns(sample, self.crop_width, crop_start(W, self.crop_width, center), out)
@@ -437,7 +457,9 @@ class CacheStream(IterableDataset):
 
 @dataclass
 class StreamLoader:
-    """Endless iterator over epochs of a CacheStream with a resumable position."""
+    """Endless iterator over epochs of a CacheStream with a resumable position: one
+    DataLoader iteration from the position on, its workers kept for the whole run (their
+    reused batch buffers too); ``load_state_dict`` restarts them at the new position."""
 
     stream: CacheStream
     num_workers: int = 0
@@ -451,9 +473,10 @@ class StreamLoader:
     def __post_init__(self) -> None:
         self._it: Iterator[dict[str, Any]] | None = None
         self._leases: LeaseTable | None = None
+        self._per_epoch = len(self.stream)  # batches per epoch, the same in every epoch
 
     def _start(self) -> None:
-        self.stream.set_position(self.epoch, self.batch)
+        self.stream.set_position(self.epoch, self.batch, endless=True)
         self._leases = LeaseTable(self.num_workers) if self.reuse_buffers and self.num_workers else None
         self.stream.lease = self._leases.table if self._leases is not None else None
         loader = DataLoader(self.stream, batch_size=None, num_workers=self.num_workers,
@@ -461,24 +484,27 @@ class StreamLoader:
                             multiprocessing_context=self.mp_context if self.num_workers else None)
         self._it = iter(loader)
 
+    def close(self) -> None:
+        """Stops the workers now (else when the loader is garbage); the next batch restarts them."""
+        it, self._it = self._it, None
+        shutdown = getattr(it, "_shutdown_workers", None)
+        if shutdown is not None:
+            shutdown()
+
     def __iter__(self) -> StreamLoader:
         return self
 
     def __next__(self) -> dict[str, Any]:
-        while True:
-            if self._it is None:
-                self._start()
-            if self._leases is not None:
-                self._leases.release_dead()
-            try:
-                out = next(self._it)  # type: ignore[arg-type]
-            except StopIteration:
-                self._it = None
-                self.epoch, self.batch = self.epoch + 1, 0
-                log.info("data: starting epoch %d", self.epoch)
-                continue
-            self.batch += 1
-            return self._leases.received(out) if self._leases is not None else out
+        if self._it is None:
+            self._start()
+        if self._leases is not None:
+            self._leases.release_dead()
+        out = next(self._it)  # type: ignore[arg-type]  # endless
+        if self.batch >= self._per_epoch:  # the first batch of the next epoch
+            self.epoch, self.batch = self.epoch + 1, 0
+            log.info("data: starting epoch %d", self.epoch)
+        self.batch += 1
+        return self._leases.received(out) if self._leases is not None else out
 
     def state_dict(self) -> dict[str, int]:
         s = self.stream
@@ -493,5 +519,6 @@ class StreamLoader:
         got = {k: int(state[k]) for k in want}
         if got != want:
             raise ConfigError(f"data state: cannot resume the same order, saved {got}, now {want}")
-        self.epoch, self.batch, self._it = int(state["epoch"]), int(state["batch"]), None
+        self.close()
+        self.epoch, self.batch = int(state["epoch"]), int(state["batch"])
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from rvdata import open_cache
-from rvmodel.batch_buffers import BatchBuffer, LeaseTable
+from rvmodel.batch_buffers import RING_SLOTS, BatchBuffer, LeaseTable
 from rvmodel.data import CacheStream, StreamLoader, collate, crop_columns, fixed_layout
 
 
@@ -30,11 +30,13 @@ def _want(cache: Any, idx: list[int], crop: int = 0) -> dict[str, Any]:
 
 
 class _Counting(StreamLoader):
-    """StreamLoader that counts the ring slots' batches it receives (tag -> times)."""
+    """StreamLoader that counts the ring slots' batches it receives (tag -> times; ``order``:
+    each batch's tag, None for a one-off buffer)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.tags: dict[tuple[int, ...], int] = {}
+        self.order: list[tuple[int, ...] | None] = []
 
     def _start(self) -> None:
         super()._start()
@@ -44,6 +46,7 @@ class _Counting(StreamLoader):
 
             def counting(batch: dict[str, Any]) -> dict[str, Any]:
                 tag = batch.get("_batch_slot")
+                self.order.append(None if tag is None else tuple(tag))
                 if tag is not None:
                     self.tags[tuple(tag)] = self.tags.get(tuple(tag), 0) + 1
                 return received(batch)
@@ -72,6 +75,66 @@ def test_reused_buffers_give_the_batches_of_fresh_ones(tiny_cache: Any, batch: i
     if not crop and not online:
         cache = open_cache(tiny_cache.url)
         assert want == [_want(cache, np.frombuffer(w["index"][2], np.int64).tolist()) for w in want]
+
+
+def test_workers_and_their_buffers_live_through_epochs(tiny_cache: Any) -> None:
+    """One DataLoader iteration for the whole run: the second epoch's first batch is refilled
+    into a buffer the worker made in the first (same shared file), and three epochs of
+    batches dropped at once never need more buffers than the ring's slots."""
+    stream = CacheStream(tiny_cache.url, batch_size=1, seed=4, block_size=2)
+    n = len(stream)
+    loader = _Counting(stream, num_workers=1)
+    for _ in range(3 * n):
+        batch = next(loader)
+        del batch
+    assert loader.epoch == 2
+    assert None not in loader.order
+    assert loader.order[n] in loader.order[:n], loader.order  # a buffer of epoch 0
+    assert len(set(loader.order)) <= RING_SLOTS, loader.order
+
+
+def test_later_epochs_are_those_of_a_loader_started_there(tiny_cache: Any) -> None:
+    """Batches of epochs 1 and 2 of one running loader (workers dealt batches across the
+    epoch boundary: 3 batches per epoch) are bit for bit those of a fresh in-process loader
+    started at that epoch, jittered crops (drawn per epoch) and online variants included."""
+    def stream() -> CacheStream:
+        return CacheStream(tiny_cache.url, batch_size=4, seed=6, block_size=2, crop_width=64,
+                           crop_jitter_deg=40.0, augment_online=1)
+
+    n = len(stream())
+    assert n == 3  # odd: the two workers' turns cross the epoch boundary
+    running = StreamLoader(stream(), num_workers=2)
+    got = [_bytes(next(running)) for _ in range(3 * n)]
+    for epoch in (1, 2):
+        fresh = StreamLoader(stream(), num_workers=0)
+        fresh.load_state_dict({**fresh.state_dict(), "epoch": epoch, "batch": 0})
+        assert [_bytes(next(fresh)) for _ in range(n)] == got[epoch * n:(epoch + 1) * n], epoch
+    assert got[n:2 * n] != got[:n]  # epochs differ (order, crops): the comparison is not vacuous
+
+
+def test_resume_restarts_a_running_loader_exactly(tiny_cache: Any) -> None:
+    """load_state_dict on a loader whose workers run (mid-epoch, or at an epoch's last
+    batch) restarts them at that position: the straight run's batches follow, and a batch
+    held from before the restart stays intact."""
+    def stream() -> CacheStream:
+        return CacheStream(tiny_cache.url, batch_size=2, seed=7, block_size=2)
+
+    n = len(stream())
+    straight_loader = StreamLoader(stream(), num_workers=2)
+    straight, states = [], []
+    for _ in range(3 * n):
+        straight.append(_bytes(next(straight_loader)))
+        states.append(straight_loader.state_dict())
+    loader = StreamLoader(stream(), num_workers=2)
+    held = next(loader)
+    want_held = _bytes(held)
+    for j in (n + 1, n - 1, 2):  # mid epoch 1, the last batch of epoch 0, early in epoch 0
+        for _ in range(3):
+            next(loader)
+        loader.load_state_dict(states[j - 1])
+        assert (loader.epoch, loader.batch) == (j // n if j % n else j // n - 1, j % n or n)
+        assert [_bytes(next(loader)) for _ in range(n + 1)] == straight[j:j + n + 1], j
+    assert _bytes(held) == want_held
 
 
 def test_a_held_batch_is_never_overwritten(tiny_cache: Any) -> None:
