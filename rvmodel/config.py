@@ -44,6 +44,12 @@ class ModelConfig:
     # sweep's own frame (LaserNet's height channel; the paper lists r, theta, e, r0, theta0).
     input_height: bool = False
     height_scale_m: float = 2.0
+    # Row-segment context (rvmodel.segments, an rvfuse addition): ``segment_inputs`` adds six
+    # input channels per sweep (ray-frame offsets to its row segment's mean, first and last
+    # point, / offset_scale_m); ``segment_pool`` concatenates the backbone features averaged
+    # over each current-sweep cell's segment before the heads (one more residual block).
+    segment_inputs: bool = False
+    segment_pool: bool = False
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 

@@ -19,7 +19,9 @@ For each class c (1..C), independently:
    "fused"``; ``"mean"`` uses the inverse of the *mean* information instead, which does not
    shrink with the number of cells). Length and width are means weighted by
    1 / (s_AT s_CT); yaw (defined up to pi) the weighted doubled-angle mean. Score = mean
-   p(c) of the cluster's cells.
+   p(c) of the cluster's cells; with ``score_scale_m`` s0 > 0 it is divided by
+   1 + mean(s_AT s_CT) / s0^2 over the cells at t = 0 (an rvfuse addition: a box its cells
+   are unsure of ranks lower; README "Training recipe", session 5).
 4. Rotated NMS on the t = 0 BEV boxes of the ``pre_nms_top_k`` best clusters: by
    descending score, drop every box whose IoU with a kept box exceeds ``nms_iou``; keep at
    most ``max_detections`` (over all classes).
@@ -56,16 +58,18 @@ _NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dty
 class DecodeConfig:
     # Chosen on training samples (README "Training recipe"): per-cell centres of a small model
     # scatter by metres, so a 1 m bandwidth splits one vehicle into fragments that a 0.3 NMS
-    # keeps; clusters of fewer than 4 cells are dropped.
+    # keeps; clusters of fewer than 2 cells are dropped (session 5: 4 -> 2, and the score
+    # ranks by the cells' scales, score_scale_m = 1 m; training-sample AP_0.5 0.148 -> 0.239).
     score_threshold: float = 0.5
     bandwidth_m: float = 2.0
     mean_shift_iterations: int = 5
     nms_iou: float = 0.1
-    min_cells: int = 4
+    min_cells: int = 2
     max_detections: int = 256
     pre_nms_top_k: int = 2048
     min_motion_m: float = 0.5
     scale_aggregation: Literal["fused", "mean"] = "fused"
+    score_scale_m: float = 1.0  # 0: score = mean p(c); > 0: ranked by the cells' t = 0 scales too
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:
@@ -76,6 +80,8 @@ class DecodeConfig:
                 or self.pre_nms_top_k < 1):
             raise ConfigError("decode: mean_shift_iterations >= 0; min_cells, max_detections and "
                               "pre_nms_top_k >= 1")
+        if self.score_scale_m < 0:
+            raise ConfigError(f"decode.score_scale_m: expected >= 0, got {self.score_scale_m!r}")
         if self.min_motion_m < 0:
             raise ConfigError(f"decode.min_motion_m: expected >= 0, got {self.min_motion_m!r}")
         if self.scale_aggregation not in ("fused", "mean"):
@@ -234,6 +240,9 @@ def aggregate_clusters(
     var_c = s**2 * cov_xx - 2 * c * s * cov_xy + c**2 * cov_yy
     scale = np.sqrt(np.maximum(np.stack([var_a, var_c], axis=-1), 0.0))
     score = np.bincount(labels, prob, minlength=G) / np.maximum(count, 1)
+    if config.score_scale_m > 0:  # mean over the cells of s_AT s_CT at t = 0, in m^2
+        area = np.bincount(labels, b[:, 0, 0] * b[:, 0, 1], minlength=G) / np.maximum(count, 1)
+        score = score / (1.0 + area / config.score_scale_m**2)
     return out, scale, along, score, count.astype(np.int64)
 
 

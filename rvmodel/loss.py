@@ -32,6 +32,11 @@ alpha / beta values, it sets them "using cross-validation"):
   size no longer cancels the centre's corner gradient (an L1 corner loss sums four signs:
   with a 0.1 rad heading error on a 12 m bus the cross-track centre gradient falls from 0.95
   to 0.025). Held-out AP_0.5 0.023 -> 0.248 (README "Training recipe").
+* ``regression_weight`` w (L = L_cls + w L_reg; the paper: w = 1): 0.3 in every config. At 1
+  the classifier stayed under-confident (cars: 21 % of their cells at p >= 0.5 on the
+  training scenes after 2000 steps) and the boxes it did find were as good as the labels let
+  them be; at 0.3 held-out AP_0.5 rose 0.15 -> 0.30 (mini_val), 0.16 -> 0.32, 0.04 -> 0.17 on
+  two other worlds, and the overfit guard reached its decode ceiling (README "Training recipe").
 * ``cell_weight_power`` p: object j weighs |cells(j)|^p (0 = the paper's 1/M sum_j; kept).
 * ``encoding_l1`` w: each foreground cell's loss l_i gains w times the L1 distance of its
   t = 0 encoding (log l, log w, centre offset in the ray frame) to the true one. With the
@@ -105,11 +110,11 @@ def corner_kl(pred_boxes: Tensor, log_sigma: Tensor, gt_boxes: Tensor, along_rad
     pred_boxes, gt_boxes: (N, T+1, 5); log_sigma: (N, T+1, 2); along_rad: (N, T+1).
     Returns (N, T+1, 2): mean over the 4 corners of KL, axis 0 along-track, 1 cross-track.
 
-    Future steps (t >= 1) with ``cfg.scale_weight_power`` p > 0: the value is the same KL,
+    With ``cfg.scale_weight_power`` p > 0 (every step, t = 0 too): the value is the same KL,
     but the corner means get the KL's gradient times sigma^p (sigma detached: p = 1 is an L1
     gradient whatever sigma has learned, beta-NLL of Seitzer et al. 2022) and sigma gets the
-    plain KL's gradient at detached means (same optimum sigma = |error| + ...). t = 0 keeps
-    the paper's plain KL, whose 1 / sigma gradient sharpens a box that is nearly right.
+    plain KL's gradient at detached means (same optimum sigma = |error| + ...). p = 0 is the
+    paper's plain KL at every step.
     """
     rot = -along_rad[..., None]  # (N, T+1, 1) into (along, cross) coordinates
     pred = rotate(box_corners(pred_boxes), rot)  # (N, T+1, 4, 2)

@@ -24,7 +24,16 @@ head's motion channels of step t are its output times ``motion_scale_m * t`` (me
 scale head reads detached features and starts at a prior of ``t * motion_scale_m / 2`` m
 (1 m at t = 0), so that learning sigma never steers the backbone. ``input_height`` (off in
 every config: it lowered held-out AP) adds LaserNet's height channel z = r sin(phi).
-Training (rvmodel.loss): disentangled corners, alpha_t = 0.3 (``data.crop_jitter_deg`` exists
+Row-segment context (rvmodel.segments, session 5; ``segment_inputs`` / ``segment_pool``, on in
+every config): each sweep's input gains six channels, the ray-frame offsets from the cell to the
+mean, first and last point of its run of the laser row, and the heads read the backbone
+features concatenated with their mean over the cell's run (one residual block): a small
+network sees where an object's visible face ends at any width. With ``loss.regression_weight
+= 0.3`` it raised held-out AP_0.5 on the seed-1 and seed-2 sets from 0.32 to 0.35 and from 0.17
+to 0.20 (two training seeds each; README "Training recipe"); without the reweighting it did
+not help.
+Training (rvmodel.loss): L_cls + 0.3 L_reg (the paper's 1 + 1 left the classifier
+under-trained: cell recall 0.2 on cars at p >= 0.5), disentangled corners, alpha_t = 0.3 (``data.crop_jitter_deg`` exists
 but is off: it cost held-out AP on the ablation's scenes). Short runs (train-tiny) keep the
 learning rate constant and evaluate the Polyak average of the weights (``train.ema_decay``)
 instead of the paper's decay, which froze the box regression (README, "Training recipe").
@@ -43,12 +52,14 @@ from torch import Tensor, nn
 
 from rvdata.errors import ConfigError
 from rvmodel.config import ModelConfig
+from rvmodel.segments import GEOMETRY_CHANNELS, row_segments, segment_geometry, segment_mean
 from rvmodel.targets import encoding_channels
 
 
 def input_channels(cfg: ModelConfig) -> int:
-    """C_in: 6 feature channels + valid (+ height with ``cfg.input_height``)."""
-    return 7 + int(cfg.input_height)
+    """C_in: 6 feature channels + valid (+ height with ``cfg.input_height``, + 6 with
+    ``cfg.segment_inputs``)."""
+    return 7 + int(cfg.input_height) + GEOMETRY_CHANNELS * int(cfg.segment_inputs)
 
 
 def normalise_inputs(features: Tensor, valid: Tensor, cfg: ModelConfig) -> Tensor:
@@ -62,6 +73,11 @@ def normalise_inputs(features: Tensor, valid: Tensor, cfg: ModelConfig) -> Tenso
     if cfg.input_height:  # z in the sweep's own frame; 0 on empty cells (range 0)
         z = features[:, :, 0] * torch.sin(features[:, :, 5]) / cfg.height_scale_m  # (B, K, H, W)
         parts.append(z[:, :, None])
+    if cfg.segment_inputs:  # every sweep's row segments in its own frame (rvmodel.segments)
+        B, K, C, H, W = features.shape
+        f, v = features.reshape(B * K, C, H, W), valid.reshape(B * K, H, W)
+        geo = segment_geometry(f, v, row_segments(f, v)) / cfg.offset_scale_m  # (B*K, 6, H, W)
+        parts.append(geo.reshape(B, K, GEOMETRY_CHANNELS, H, W).to(x.dtype))
     return torch.cat(parts, dim=2)  # (B, K, C_in, H, W)
 
 
@@ -239,6 +255,8 @@ class RVFuseNet(nn.Module):
             self.fusion = EarlyFusion(cfg)
         self.backbone = Backbone(self.fusion.out_channels, cfg)
         c0, steps = cfg.backbone_channels[0], cfg.future_steps + 1
+        # segment_pool: [features, their mean over the cell's row segment] -> one residual block
+        self.pool_block = ResBlock(2 * c0, c0, cfg.groups) if cfg.segment_pool else None
         self.cls_head = nn.Conv2d(c0, cfg.num_classes + 1, 1)
         self.box_head = nn.Conv2d(c0, encoding_channels(cfg.future_steps), 1)
         self.sigma_head = nn.Conv2d(c0, 2 * steps, 1)
@@ -296,6 +314,9 @@ class RVFuseNet(nn.Module):
             scaled[key] = batch[key].to(x.dtype) / cfg.offset_scale_m  # (B, K-1, 3, H, W)
         fused = self.fusion(x, scaled)  # (B, C_f, H, W)
         y = self.backbone(fused)  # (B, c0, H, W)
+        if self.pool_block is not None:
+            f, v = batch["features"][:, -1], batch["valid"][:, -1]  # current sweep
+            y = self.pool_block(torch.cat((y, segment_mean(y, row_segments(f, v), v)), dim=1))
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)
             "box": self.box_head(y) * self.box_scale.to(y.dtype),  # (B, E, H, W)

@@ -64,8 +64,12 @@ def test_aggregation_weights_by_inverse_variance() -> None:
     # Fused scale: (1 + 1/4)^-1/2 along, (1 + 1)^-1/2 cross.
     assert scale[0, 0, 0] == pytest.approx(1.25 ** -0.5)
     assert scale[0, 0, 1] == pytest.approx(0.5 ** 0.5)
-    assert score[0] == pytest.approx(0.7)
+    # Score: mean p = 0.7 over 1 + mean(s_AT s_CT) / (1 m)^2 = 1 + (1 + 2) / 2 (score_scale_m = 1).
+    assert score[0] == pytest.approx(0.7 / 2.5)
     assert count[0] == 2
+    *_, score_p, _ = aggregate_clusters(
+        boxes, ls, np.array([0.8, 0.6]), np.zeros(2, np.int64), 1, DecodeConfig(score_scale_m=0.0))
+    assert score_p[0] == pytest.approx(0.7)  # the plain mean probability
     _, scale_mean, *_ = aggregate_clusters(
         boxes, ls, np.array([0.8, 0.6]), np.zeros(2, np.int64), 1, DecodeConfig(scale_aggregation="mean"))
     assert scale_mean[0, 0, 0] == pytest.approx(math.sqrt(2 / 1.25))  # inverse of the mean information

@@ -28,7 +28,7 @@ from tests.fixtures.cache import make_cache, real_samples
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "pipelines" / "configs" / "train-tiny.toml"
 OVERFIT_STEPS = 450
-MIN_AP_07 = 0.6
+MIN_AP_07 = 0.8
 MAX_L2_3S_M = 0.5
 
 
@@ -69,11 +69,14 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
     m = evaluate(url, tmp_path / "run", tmp_path / "eval", splits=("mini_train", "mini_val"),
                  num_pictures=0).metrics["mean"]
     got = {"ap": m["ap"], "l2_m": m["l2_m"], "zero_motion_m": m["l2_zero_motion_m"]}
-    # The issue asks AP_0.7 >= 0.9 and L2 at 3 s <= 0.5 m. The recipe (constant lr + ema 0.998)
-    # measured AP_0.7 0.67, AP_0.5 0.72, L2 0.32 m after 450 steps (57 s CPU of training); the
-    # session-3 recipe (lr decay, no average) 0.68 / 0.78 / 0.43 m (68 s): some objects are
-    # never found (README: Training recipe). The paper's objective as first
-    # written (alpha_t = 4, plain KL) reached AP_0.7 0.02 after 600 steps (issue 14).
+    # The issue asks AP_0.7 >= 0.9 and L2 at 3 s <= 0.5 m. Session 5's recipe (row-segment
+    # context, regression_weight 0.3, decode min_cells 2 and score_scale_m 1) measured AP_0.7
+    # 0.84 = AP_0.5, L2 0.28 m (100 s CPU on a loaded machine): 16 of the 19 objects, every one
+    # with >= 4 cells; the 3 with 1-3 cells in the crop are never classified (with
+    # regression_weight 0.1 and no segments all 19: AP_0.7 1.00, but held out it forecasts no
+    # better than standing still). Session 4's recipe: 0.67 / 0.72 / 0.32 m (README: Training
+    # recipe). The paper's objective as first written (alpha_t = 4, plain KL) reached AP_0.7
+    # 0.02 after 600 steps (issue 14).
     assert m["ap"]["0.7"] >= MIN_AP_07, got
     assert m["l2_m"]["3"] is not None, got
     assert m["l2_m"]["3"] <= MAX_L2_3S_M, got
