@@ -33,9 +33,8 @@ alpha / beta values, it sets them "using cross-validation"):
   with a 0.1 rad heading error on a 12 m bus the cross-track centre gradient falls from 0.95
   to 0.025). Held-out AP_0.5 0.023 -> 0.248 (README "Training recipe").
 * ``regression_weight`` w (L = L_cls + w L_reg; the paper: w = 1): 0.3 in every config. At 1
-  the classifier stayed under-confident (cars: 21 % of their cells at p >= 0.5 on the
-  training scenes after 2000 steps) and the boxes it did find were as good as the labels let
-  them be; at 0.3 held-out AP_0.5 rose 0.15 -> 0.30 (mini_val), 0.16 -> 0.32, 0.04 -> 0.17 on
+  the classifier stayed under-confident (cars: 21 % of their cells at p >= 0.5 in the seed-0
+  scenes, four of five trained on, after 2000 steps); at 0.3 held-out AP_0.5 rose 0.15 -> 0.30 (mini_val), 0.16 -> 0.32, 0.04 -> 0.17 on
   two other worlds, and the overfit guard reached its decode ceiling (README "Training recipe").
 * ``cell_weight_power`` p: object j weighs |cells(j)|^p (0 = the paper's 1/M sum_j; kept).
 * ``encoding_l1`` w: each foreground cell's loss l_i gains w times the L1 distance of its
