@@ -18,15 +18,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-RANGE, AZIMUTH, ELEVATION = 0, 1, 5  # feature channels used (rvdata.contract.FEATURE_CHANNELS)
+from rvmodel.targets import RANGE, cell_geometry
+
 GEOMETRY_CHANNELS = 6
-
-
-def cell_points(features: Tensor) -> tuple[Tensor, Tensor]:
-    """(N, 6, H, W) features of one sweep -> BEV points (N, H, W, 2) in its own frame, azimuth (N, H, W)."""
-    r, az = features[:, RANGE], features[:, AZIMUTH]
-    horiz = r * torch.cos(features[:, ELEVATION])
-    return torch.stack((horiz * torch.cos(az), horiz * torch.sin(az)), dim=-1), az
 
 
 def row_segments(features: Tensor, valid: Tensor, *, min_gap_m: float = 0.6,
@@ -37,7 +31,7 @@ def row_segments(features: Tensor, valid: Tensor, *, min_gap_m: float = 0.6,
     cell); callers mask them.
     """
     N, _, H, W = features.shape
-    p, _ = cell_points(features)  # (N, H, W, 2)
+    p, _ = cell_geometry(features)  # (N, H, W, 2) BEV points in the sweep's own frame
     gap = (p[:, :, 1:] - p[:, :, :-1]).norm(dim=-1)  # (N, H, W-1)
     limit = (gap_fraction * features[:, RANGE, :, 1:]).clamp(min=min_gap_m)
     cut = (gap > limit) | ~valid[:, :, 1:] | ~valid[:, :, :-1]  # (N, H, W-1)
@@ -63,7 +57,7 @@ def segment_geometry(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
     """(N, 6, H, W): from each cell to its segment's mean point, first point and last point,
     in metres in the cell's ray frame (radial, tangential); 0 on empty cells."""
     N, _, H, W = features.shape
-    p, az = cell_points(features)  # (N, H, W, 2), (N, H, W)
+    p, az = cell_geometry(features)  # (N, H, W, 2), (N, H, W)
     k = keys.reshape(-1)
     v = valid.reshape(-1)
     pf = p.reshape(-1, 2)
