@@ -258,6 +258,7 @@ def write_report(exp: Experiment, metrics: dict[str, dict[str, Any]], warp: dict
             done = exp.runs_dir / f"{f}-s{s}" / "done.json"
             if done.exists():
                 train_wall[f"{f}-s{s}"] = json.loads(done.read_text())
+    train_min = sum(float(d.get("wall_s") or 0.0) for d in train_wall.values()) / 60
     width = facts.pop("_width", "?")
     facts_eval = ", ".join(f"{k} {v}" for k, v in facts.pop("_eval").items())
     split_lines = "\n".join(
@@ -285,7 +286,8 @@ Held-out samples: {facts_eval}
 
 Training (each run): {tc.train.steps} steps x batch {tc.data.batch_size}, crop {tc.data.crop_width} of {width} columns
 centred on sensor azimuth {tc.data.crop_center_deg:g} deg (90 = ahead; train and eval), encoder {tc.model.encoder_channels} ch, backbone {list(tc.model.backbone_channels)},
-K = {tc.model.num_sweeps} sweeps. Wall time of the whole script run: {wall_s / 60:.1f} min.
+K = {tc.model.num_sweeps} sweeps. Training wall time, summed over the runs: {train_min:.1f} min; this
+script run (with --report-only: evaluation and report only): {wall_s / 60:.1f} min.
 
 ## Table II (mean ± spread over seeds; spread = half the range)
 
