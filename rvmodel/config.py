@@ -50,6 +50,12 @@ class ModelConfig:
     # over each current-sweep cell's segment before the heads (one more residual block).
     segment_inputs: bool = False
     segment_pool: bool = False
+    # Surface components (rvmodel.segments, session 6): row segments joined across rows where
+    # the surface is steep. ``component_inputs`` adds eight input channels per sweep (the
+    # component's mean, visible height, top, rows, extents, size; scaled in rvmodel.model);
+    # ``component_pool`` makes segment_pool average over the component instead of the row run.
+    component_inputs: bool = False
+    component_pool: bool = False
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 

@@ -52,14 +52,28 @@ from torch import Tensor, nn
 
 from rvdata.errors import ConfigError
 from rvmodel.config import ModelConfig
-from rvmodel.segments import GEOMETRY_CHANNELS, row_segments, segment_geometry, segment_mean
+from rvmodel.segments import (
+    COMPONENT_CHANNELS,
+    GEOMETRY_CHANNELS,
+    component_geometry,
+    row_segments,
+    segment_geometry,
+    segment_mean,
+    surface_components,
+)
 from rvmodel.targets import encoding_channels
 
 
 def input_channels(cfg: ModelConfig) -> int:
     """C_in: 6 feature channels + valid (+ height with ``cfg.input_height``, + 6 with
-    ``cfg.segment_inputs``)."""
-    return 7 + int(cfg.input_height) + GEOMETRY_CHANNELS * int(cfg.segment_inputs)
+    ``cfg.segment_inputs``, + 8 with ``cfg.component_inputs``)."""
+    return (7 + int(cfg.input_height) + GEOMETRY_CHANNELS * int(cfg.segment_inputs)
+            + COMPONENT_CHANNELS * int(cfg.component_inputs))
+
+
+# component_geometry's channels -> about unit scale: offsets, height and top z / 2 m, rows / 8,
+# extents / 4 m, log(cells) / 4
+_COMPONENT_SCALE = (0.5, 0.5, 0.5, 0.5, 0.125, 0.25, 0.25, 0.25)
 
 
 def normalise_inputs(features: Tensor, valid: Tensor, cfg: ModelConfig) -> Tensor:
@@ -73,11 +87,17 @@ def normalise_inputs(features: Tensor, valid: Tensor, cfg: ModelConfig) -> Tenso
     if cfg.input_height:  # z in the sweep's own frame; 0 on empty cells (range 0)
         z = features[:, :, 0] * torch.sin(features[:, :, 5]) / cfg.height_scale_m  # (B, K, H, W)
         parts.append(z[:, :, None])
-    if cfg.segment_inputs:  # every sweep's row segments in its own frame (rvmodel.segments)
+    if cfg.segment_inputs or cfg.component_inputs:  # every sweep in its own frame (rvmodel.segments)
         B, K, C, H, W = features.shape
         f, v = features.reshape(B * K, C, H, W), valid.reshape(B * K, H, W)
-        geo = segment_geometry(f, v, row_segments(f, v)) / cfg.offset_scale_m  # (B*K, 6, H, W)
-        parts.append(geo.reshape(B, K, GEOMETRY_CHANNELS, H, W).to(x.dtype))
+        keys = row_segments(f, v)
+        if cfg.segment_inputs:
+            geo = segment_geometry(f, v, keys) / cfg.offset_scale_m  # (B*K, 6, H, W)
+            parts.append(geo.reshape(B, K, GEOMETRY_CHANNELS, H, W).to(x.dtype))
+        if cfg.component_inputs:
+            comp = component_geometry(f, v, surface_components(f, v, keys))  # (B*K, 8, H, W)
+            comp = comp * comp.new_tensor(_COMPONENT_SCALE)[None, :, None, None]
+            parts.append(comp.reshape(B, K, COMPONENT_CHANNELS, H, W).to(x.dtype))
     return torch.cat(parts, dim=2)  # (B, K, C_in, H, W)
 
 
@@ -316,7 +336,10 @@ class RVFuseNet(nn.Module):
         y = self.backbone(fused)  # (B, c0, H, W)
         if self.pool_block is not None:
             f, v = batch["features"][:, -1], batch["valid"][:, -1]  # current sweep
-            y = self.pool_block(torch.cat((y, segment_mean(y, row_segments(f, v), v)), dim=1))
+            keys = row_segments(f, v)
+            if cfg.component_pool:
+                keys = surface_components(f, v, keys)
+            y = self.pool_block(torch.cat((y, segment_mean(y, keys, v)), dim=1))
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)
             "box": self.box_head(y) * self.box_scale.to(y.dtype),  # (B, E, H, W)

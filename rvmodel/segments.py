@@ -10,6 +10,14 @@ needs the object's extent (where its ends are, how long its visible face is), wh
 convolutional network sees only within its receptive field; a segment gives every cell its
 run's ends and mean at any width (README "Training recipe", session 5).
 
+Surface components (session 6) join row segments across rows: two vertically adjacent
+cells are linked when their points are close in the ground plane *and* the surface between
+them is steep (BEV distance <= max(``min_vertical_m``, ``steepness`` * |dz|), and within the
+row gap limit), so a vehicle's side or back is one component while the ground, whose rings
+lie metres apart, is not joined to it. A component's visible height, row span, extent and
+centre give every cell what a box needs beyond the row: a truck is taller than a car, and
+its length goes with it (``component_geometry``).
+
 Notation: N images (batch x sweeps), H rows, W columns, D feature channels.
 """
 
@@ -18,9 +26,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from rvmodel.targets import RANGE, cell_geometry
+from rvmodel.targets import ELEVATION, RANGE, cell_geometry
 
 GEOMETRY_CHANNELS = 6
+COMPONENT_CHANNELS = 8
 
 
 def row_segments(features: Tensor, valid: Tensor, *, min_gap_m: float = 0.6,
@@ -77,3 +86,75 @@ def segment_geometry(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
         parts += [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]
     out = torch.stack(parts, dim=1) * vf[:, None]  # (NHW, 6)
     return out.reshape(N, H, W, GEOMETRY_CHANNELS).permute(0, 3, 1, 2)
+
+
+def surface_components(features: Tensor, valid: Tensor, row_keys: Tensor, *, iterations: int = 8,
+                       min_gap_m: float = 0.6, gap_fraction: float = 0.03, min_vertical_m: float = 0.3,
+                       steepness: float = 0.7) -> Tensor:
+    """Component key of every cell (module doc): row segments joined across linked rows.
+
+    features: (N, 6, H, W); valid: (N, H, W); row_keys: ``row_segments`` of the same images.
+    Labels propagate ``iterations`` times (one step across rows, then to the whole row run),
+    so a component spans at most that many rows' worth of zig-zag; the key of a component is
+    its smallest row key (a flat id into N * H * W, as row_segments').
+    """
+    N, _, H, W = features.shape
+    p, _ = cell_geometry(features)  # (N, H, W, 2)
+    z = features[:, RANGE] * torch.sin(features[:, ELEVATION])  # (N, H, W) height in the sweep frame
+    d = (p[:, 1:] - p[:, :-1]).norm(dim=-1)  # (N, H-1, W) between rows h and h+1
+    dz = (z[:, 1:] - z[:, :-1]).abs()
+    limit = (gap_fraction * features[:, RANGE, 1:]).clamp(min=min_gap_m)
+    steep = (steepness * dz).clamp(min=min_vertical_m)
+    link = valid[:, 1:] & valid[:, :-1] & (d <= torch.minimum(limit, steep))  # (N, H-1, W)
+    big = torch.iinfo(torch.int64).max
+    flat_keys = row_keys.reshape(-1)
+    label = row_keys
+    for _ in range(iterations):
+        m = torch.where(link, torch.minimum(label[:, 1:], label[:, :-1]), big)  # (N, H-1, W)
+        new = label.clone()
+        new[:, 1:] = torch.minimum(new[:, 1:], m)
+        new[:, :-1] = torch.minimum(new[:, :-1], m)
+        run_min = torch.full_like(flat_keys, big).scatter_reduce(0, flat_keys, new.reshape(-1), "amin")
+        label = run_min[flat_keys].reshape(N, H, W)
+    return label
+
+
+def component_geometry(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
+    """(N, 8, H, W) per cell, of its component (``surface_components``), 0 on empty cells:
+    offset to the component's mean point in the cell's ray frame (radial, tangential, m);
+    visible height z_max - z_min (m) and top z_max (sweep frame, m); rows spanned; radial
+    and tangential extent in the ray frame of the component's mean point (m); log(cells)."""
+    N, _, H, W = features.shape
+    p, az = cell_geometry(features)  # (N, H, W, 2), (N, H, W)
+    z = (features[:, RANGE] * torch.sin(features[:, ELEVATION])).reshape(-1)
+    k = keys.reshape(-1)
+    v = valid.reshape(-1)
+    vf = v.to(p.dtype)
+    pf = p.reshape(-1, 2)
+    size = N * H * W
+    count = vf.new_zeros(size).index_add(0, k, vf)
+    mean = (pf.new_zeros(size, 2).index_add(0, k, pf * vf[:, None]) / count.clamp(min=1)[:, None])  # (size, 2)
+    inf = torch.tensor(float("inf"), dtype=p.dtype, device=p.device)
+
+    def span(x: Tensor) -> tuple[Tensor, Tensor]:  # per cell: min and max of x over its component
+        lo = torch.full((size,), float("inf"), dtype=x.dtype, device=x.device).scatter_reduce(
+            0, k, torch.where(v, x, inf.to(x.dtype)), "amin")[k]
+        hi = torch.full((size,), float("-inf"), dtype=x.dtype, device=x.device).scatter_reduce(
+            0, k, torch.where(v, x, -inf.to(x.dtype)), "amax")[k]
+        return lo, hi
+
+    m = mean[k]  # (NHW, 2) the cell's component mean
+    c, s = torch.cos(az).reshape(-1), torch.sin(az).reshape(-1)
+    d = m - pf
+    z_lo, z_hi = span(z)
+    rows = torch.arange(H, device=p.device, dtype=p.dtype).reshape(1, H, 1).expand(N, H, W).reshape(-1)
+    r_lo, r_hi = span(rows)
+    ca = torch.atan2(m[:, 1], m[:, 0])  # the component's bearing
+    cc, cs = torch.cos(ca), torch.sin(ca)
+    rad_lo, rad_hi = span(cc * pf[:, 0] + cs * pf[:, 1])
+    tan_lo, tan_hi = span(-cs * pf[:, 0] + cc * pf[:, 1])
+    parts = [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], z_hi - z_lo, z_hi, r_hi - r_lo + 1,
+             rad_hi - rad_lo, tan_hi - tan_lo, torch.log(count[k].clamp(min=1))]
+    out = torch.stack(parts, dim=1)  # (NHW, 8); empty cells hold +-inf spans here
+    out = torch.where(v[:, None], out, torch.zeros_like(out))
+    return out.reshape(N, H, W, COMPONENT_CHANNELS).permute(0, 3, 1, 2)

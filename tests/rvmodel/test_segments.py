@@ -1,5 +1,5 @@
-"""Row segments (rvmodel.segments): where runs start, what a cell learns of its run, and the
-model options that use them."""
+"""Row segments and surface components (rvmodel.segments): where runs start, which rows join,
+what a cell learns of its run and its component, and the model options that use them."""
 
 from __future__ import annotations
 
@@ -7,12 +7,21 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from rvmodel.config import TrainConfig
 from rvmodel.data import collate
 from rvmodel.model import RVFuseNet, input_channels
-from rvmodel.segments import row_segments, segment_geometry, segment_mean
+from rvmodel.segments import (
+    component_geometry,
+    row_segments,
+    segment_geometry,
+    segment_mean,
+    surface_components,
+)
 from tests.rvmodel.samples import make_sample
 
 TINY = Path(__file__).resolve().parents[2] / "pipelines" / "configs" / "train-tiny.toml"
@@ -80,3 +89,112 @@ def test_segment_options_change_inputs_and_keep_output_shapes() -> None:
         assert got == shapes
         loss = sum(t.float().square().mean() for t in out.values())
         loss.backward()  # every option is differentiable end to end
+
+
+def _image(points: dict[tuple[int, int], tuple[float, float, float]], H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(row, col) -> (x, y, z) points: features (1, 6, H, W) (range, azimuth, elevation), valid."""
+    f = torch.zeros(1, 6, H, W, dtype=torch.float64)
+    valid = torch.zeros(1, H, W, dtype=torch.bool)
+    for (h, w), (x, y, z) in points.items():
+        r = math.sqrt(x * x + y * y + z * z)
+        f[0, 0, h, w], f[0, 1, h, w], f[0, 5, h, w] = r, math.atan2(y, x), math.asin(z / r)
+        valid[0, h, w] = True
+    return f, valid
+
+
+def _wall_and_ground() -> tuple[torch.Tensor, torch.Tensor]:
+    # rows 0-2: the back of a vehicle at y = 10 m, x = -0.4..0.4, z = 0.2 / 0.6 / 1.0 (row 0 lowest);
+    # row 3 of the image holds ground points at y = 6 m (z = -1.8), below and 4 m in front of it
+    pts = {}
+    for h, z in enumerate((0.2, 0.6, 1.0)):
+        for w, x in enumerate((-0.4, -0.2, 0.0, 0.2, 0.4)):
+            pts[(h + 1, w)] = (x, 10.0, z)
+    for w, x in enumerate((-0.4, -0.2, 0.0, 0.2, 0.4)):
+        pts[(0, w)] = (x, 6.0, -1.8)
+    return _image(pts, 4, 6)
+
+
+def test_components_join_a_steep_surface_across_rows_but_not_the_ground() -> None:
+    f, v = _wall_and_ground()
+    keys = surface_components(f, v, row_segments(f, v))[0]
+    wall = {int(keys[h, w]) for h in (1, 2, 3) for w in range(5)}
+    ground = {int(keys[0, w]) for w in range(5)}
+    assert len(wall) == 1
+    assert len(ground) == 1
+    assert wall != ground
+    # one iteration joins only neighbouring rows' runs: rows 1 and 3 still differ
+    k1 = surface_components(f, v, row_segments(f, v), iterations=1)[0]
+    assert int(k1[1, 0]) == int(k1[2, 0])
+    assert int(k1[3, 0]) != int(k1[1, 0])
+
+
+def test_component_geometry_by_hand() -> None:
+    f, v = _wall_and_ground()
+    g = component_geometry(f, v, surface_components(f, v, row_segments(f, v)))[0]  # (8, H, W)
+    h, w = 1, 0  # the wall's lowest-left cell at (-0.4, 10, 0.2); its component's mean (0, 10)
+    az = math.atan2(10.0, -0.4)
+    assert abs(float(g[0, h, w]) - (math.cos(az) * 0.4)) < 1e-9  # radial offset to the mean
+    assert abs(float(g[1, h, w]) - (-math.sin(az) * 0.4)) < 1e-9  # tangential
+    assert abs(float(g[2, h, w]) - 0.8) < 1e-9  # visible height 1.0 - 0.2
+    assert abs(float(g[3, h, w]) - 1.0) < 1e-9  # top
+    assert float(g[4, h, w]) == 3.0  # rows spanned
+    assert abs(float(g[5, h, w])) < 1e-9  # no radial extent: a flat back
+    assert abs(float(g[6, h, w]) - 0.8) < 1e-9  # tangential extent (its bearing is +y)
+    assert abs(float(g[7, h, w]) - math.log(15)) < 1e-9
+    assert abs(float(g[2, 0, 0])) < 1e-9
+    assert float(g[4, 0, 0]) == 1.0
+    assert torch.all(g[:, :, 5] == 0)  # empty column
+
+
+def test_components_match_connected_components_on_a_synthetic_sweep() -> None:
+    sample = make_sample(3, num_objects=4)
+    f = torch.as_tensor(sample["features"][-1:]).double()  # (1, 6, H, W) current sweep
+    v = torch.as_tensor(sample["valid"][-1:])
+    H, W = v.shape[1:]
+    keys = surface_components(f, v, row_segments(f, v), iterations=64)[0].numpy()
+    # the same links, solved exactly
+    rk = row_segments(f, v)[0].numpy()
+    r, el = f[0, 0].numpy(), f[0, 5].numpy()
+    p = np.stack((r * np.cos(el) * np.cos(f[0, 1].numpy()), r * np.cos(el) * np.sin(f[0, 1].numpy())), -1)
+    z = r * np.sin(el)
+    vv = v[0].numpy()
+    idx = np.arange(H * W).reshape(H, W)
+    d = np.linalg.norm(p[1:] - p[:-1], axis=-1)
+    ok = vv[1:] & vv[:-1] & (d <= np.minimum(np.maximum(0.6, 0.03 * r[1:]), np.maximum(0.3, 0.7 * np.abs(z[1:] - z[:-1]))))
+    same_run = rk[:, 1:] == rk[:, :-1]
+    a = np.concatenate((idx[1:][ok], idx[:, 1:][same_run]))
+    b = np.concatenate((idx[:-1][ok], idx[:, :-1][same_run]))
+    _, lab = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(H * W, H * W)), directed=False)
+    lab = lab.reshape(H, W)
+    pairs = {(int(x), int(y)) for x, y in zip(keys[vv], lab[vv], strict=True)}
+    assert len(pairs) == len({x for x, _ in pairs}) == len({y for _, y in pairs})  # a bijection
+    assert len(pairs) < vv.sum()  # some rows joined
+
+
+def test_component_options_change_inputs_and_keep_output_shapes() -> None:
+    cfg = replace(TrainConfig.from_toml(TINY).model, component_inputs=False, component_pool=False)
+    batch = collate([make_sample(0), make_sample(1, num_objects=3)])
+    shapes = None
+    for ci, cp in ((False, False), (True, False), (True, True)):
+        c = replace(cfg, component_inputs=ci, component_pool=cp)
+        assert input_channels(c) == input_channels(cfg) + 8 * ci
+        torch.manual_seed(0)
+        out = RVFuseNet(c)(batch)
+        got = {k: tuple(t.shape) for k, t in out.items()}
+        shapes = shapes or got
+        assert got == shapes
+        assert all(torch.isfinite(t).all() for t in out.values())
+        sum(t.float().square().mean() for t in out.values()).backward()
+
+
+def test_gently_sloping_rows_stay_apart_steep_ones_join() -> None:
+    # two rows 0.5 m apart in the ground plane: 0.05 m of height between them is ground, 1 m a wall
+    for dz, joined in ((0.05, False), (1.0, True)):
+        pts = {(h, w): (x, 10.0 + 0.5 * h * (dz < 0.5), -1.8 + dz * h)
+               for h in (0, 1) for w, x in enumerate((-0.2, 0.0, 0.2))}
+        f, v = _image(pts, 2, 3)
+        keys = surface_components(f, v, row_segments(f, v))[0]
+        assert (int(keys[0, 0]) == int(keys[1, 0])) is joined
+        # without the steepness test (any slope joins within the row gap limit) the ground joins too
+        loose = surface_components(f, v, row_segments(f, v), min_vertical_m=0.6)[0]
+        assert int(loose[0, 0]) == int(loose[1, 0])
