@@ -334,14 +334,23 @@ class RVFuseNet(nn.Module):
             scaled[key] = batch[key].to(x.dtype) / cfg.offset_scale_m  # (B, K-1, 3, H, W)
         fused = self.fusion(x, scaled)  # (B, C_f, H, W)
         y = self.backbone(fused)  # (B, c0, H, W)
-        if self.pool_block is not None:
-            f, v = batch["features"][:, -1], batch["valid"][:, -1]  # current sweep
+        f, v = batch["features"][:, -1], batch["valid"][:, -1]  # current sweep
+        keys = comp = None
+        if self.pool_block is not None or cfg.anchor != "cell":
             keys = row_segments(f, v)
-            if cfg.component_pool:
-                keys = surface_components(f, v, keys)
-            y = self.pool_block(torch.cat((y, segment_mean(y, keys, v)), dim=1))
+            if cfg.component_pool or cfg.anchor == "component":
+                comp = surface_components(f, v, keys)
+        if self.pool_block is not None:
+            pool_keys = comp if cfg.component_pool and comp is not None else keys
+            assert pool_keys is not None
+            y = self.pool_block(torch.cat((y, segment_mean(y, pool_keys, v)), dim=1))
+        box = self.box_head(y) * self.box_scale.to(y.dtype)  # (B, E, H, W)
+        if keys is not None and cfg.anchor != "cell":  # the head's centre offset is a residual
+            anchor = (component_geometry(f, v, comp) if comp is not None and cfg.anchor == "component"
+                      else segment_geometry(f, v, keys))[:, :2]  # (B, 2, H, W) to the mean point, ray frame
+            box = torch.cat((box[:, :2], box[:, 2:4] + anchor.to(box.dtype), box[:, 4:]), dim=1)
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)
-            "box": self.box_head(y) * self.box_scale.to(y.dtype),  # (B, E, H, W)
+            "box": box,  # (B, E, H, W)
             "log_sigma": self._log_sigma(y),  # (B, 2 (T+1), H, W)
         }

@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -198,3 +199,35 @@ def test_gently_sloping_rows_stay_apart_steep_ones_join() -> None:
         # without the steepness test (any slope joins within the row gap limit) the ground joins too
         loose = surface_components(f, v, row_segments(f, v), min_vertical_m=0.6)[0]
         assert int(loose[0, 0]) == int(loose[1, 0])
+
+
+def test_anchored_centres_start_at_the_segment_or_component_mean() -> None:
+    from rvmodel.targets import cell_geometry, decode_cell_boxes
+
+    base = TrainConfig.from_toml(TINY).model
+    batch = collate([make_sample(2, num_objects=3)])
+    f, v = batch["features"][:, -1], batch["valid"][:, -1]
+    keys = row_segments(f, v)
+    for anchor, geo in (("segment", segment_geometry(f, v, keys)),
+                        ("component", component_geometry(f, v, surface_components(f, v, keys)))):
+        model = RVFuseNet(replace(base, anchor=anchor))  # type: ignore[arg-type]
+        torch.nn.init.zeros_(model.box_head.weight)  # the head outputs its bias: offset 0 + anchor
+        with torch.no_grad():
+            box = model(batch)["box"]
+        assert torch.allclose(box[:, 2:4], geo[:, :2].to(box.dtype), atol=1e-5)
+        # decoded: every valid cell's t = 0 centre is the mean point of its segment / component
+        xy, az = cell_geometry(f)
+        cell = torch.nonzero(v[0].reshape(-1)).squeeze(1)
+        enc = box[0].flatten(1)[:, cell].T
+        centre = decode_cell_boxes(enc, xy[0].reshape(-1, 2)[cell], az[0].reshape(-1)[cell])[:, 0, :2]
+        k = (keys if anchor == "segment" else surface_components(f, v, keys))[0].reshape(-1)[cell]
+        for key in k.unique()[:20]:
+            pts = xy[0].reshape(-1, 2)[cell][k == key]
+            assert torch.allclose(centre[k == key], pts.mean(0).expand_as(pts).to(centre.dtype), atol=1e-4)
+
+
+def test_a_bad_anchor_is_a_config_error() -> None:
+    from rvdata.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"model\.anchor"):
+        replace(TrainConfig.from_toml(TINY).model, anchor="centroid")  # type: ignore[arg-type]
