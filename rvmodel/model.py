@@ -32,6 +32,11 @@ network sees where an object's visible face ends at any width. With ``loss.regre
 = 0.3`` it raised held-out AP_0.5 on the seed-1 and seed-2 sets from 0.32 to 0.35 and from 0.17
 to 0.20 (two training seeds each; README "Training recipe"); without the reweighting it did
 not help.
+Surface components (session 6; ``component_inputs``, ``component_pool``, off): row segments
+joined across steep rows, eight geometry channels per sweep or the pooling group; and
+``anchor`` ("segment" / "component", default "cell"): the t = 0 centre offset as a residual
+from the run's or component's mean point. Measured and not kept: detection inside the seed
+spread or worse, forecasts worse (README "Training recipe", session 6).
 Training (rvmodel.loss): L_cls + 0.3 L_reg (the paper's 1 + 1 left the classifier
 under-trained: cell recall 0.2 on cars at p >= 0.5), disentangled corners, alpha_t = 0.3 (``data.crop_jitter_deg`` exists
 but is off: it cost held-out AP on the ablation's scenes). Short runs (train-tiny) keep the
