@@ -76,20 +76,28 @@ def test_segment_mean_stays_inside_a_run_and_ignores_empty_cells() -> None:
     assert m == [2.0, 2.0, 7.0, 0.0]
 
 
-def test_segment_options_change_inputs_and_keep_output_shapes() -> None:
+OPTIONS: tuple[tuple[dict[str, object], int], ...] = (  # (ModelConfig overrides, extra input channels)
+    ({}, 0), ({"segment_inputs": True}, 6), ({"segment_pool": True}, 0),
+    ({"segment_inputs": True, "segment_pool": True}, 6), ({"component_inputs": True}, 8),
+    ({"component_inputs": True, "segment_pool": True, "component_pool": True}, 8),
+    ({"anchor": "segment"}, 0), ({"anchor": "component", "segment_pool": True}, 0),
+)
+
+
+def test_segment_and_component_options_change_inputs_and_keep_output_shapes() -> None:
     cfg = replace(TrainConfig.from_toml(TINY).model, segment_inputs=False, segment_pool=False)
     batch = collate([make_sample(0), make_sample(1, num_objects=3)])
     shapes = None
-    for si, sp in ((False, False), (True, False), (False, True), (True, True)):
-        c = replace(cfg, segment_inputs=si, segment_pool=sp)
-        assert input_channels(c) == input_channels(cfg) + 6 * si
+    for options, extra in OPTIONS:
+        c = replace(cfg, **options)  # type: ignore[arg-type]
+        assert input_channels(c) == input_channels(cfg) + extra
         torch.manual_seed(0)
         out = RVFuseNet(c)(batch)
         got = {k: tuple(t.shape) for k, t in out.items()}
         shapes = shapes or got
         assert got == shapes
-        loss = sum(t.float().square().mean() for t in out.values())
-        loss.backward()  # every option is differentiable end to end
+        assert all(torch.isfinite(t).all() for t in out.values())
+        sum(t.float().square().mean() for t in out.values()).backward()  # differentiable end to end
 
 
 def _image(points: dict[tuple[int, int], tuple[float, float, float]], H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -170,22 +178,6 @@ def test_components_match_connected_components_on_a_synthetic_sweep() -> None:
     pairs = {(int(x), int(y)) for x, y in zip(keys[vv], lab[vv], strict=True)}
     assert len(pairs) == len({x for x, _ in pairs}) == len({y for _, y in pairs})  # a bijection
     assert len(pairs) < vv.sum()  # some rows joined
-
-
-def test_component_options_change_inputs_and_keep_output_shapes() -> None:
-    cfg = replace(TrainConfig.from_toml(TINY).model, component_inputs=False, component_pool=False)
-    batch = collate([make_sample(0), make_sample(1, num_objects=3)])
-    shapes = None
-    for ci, cp in ((False, False), (True, False), (True, True)):
-        c = replace(cfg, component_inputs=ci, component_pool=cp)
-        assert input_channels(c) == input_channels(cfg) + 8 * ci
-        torch.manual_seed(0)
-        out = RVFuseNet(c)(batch)
-        got = {k: tuple(t.shape) for k, t in out.items()}
-        shapes = shapes or got
-        assert got == shapes
-        assert all(torch.isfinite(t).all() for t in out.values())
-        sum(t.float().square().mean() for t in out.values()).backward()
 
 
 def test_gently_sloping_rows_stay_apart_steep_ones_join() -> None:
