@@ -17,6 +17,8 @@ from rvdata.errors import ConfigError
 
 Fusion = Literal["incremental", "late", "early"]
 FUSIONS: tuple[str, ...] = get_args(Fusion)
+Anchor = Literal["cell", "segment", "component"]
+ANCHORS: tuple[str, ...] = get_args(Anchor)
 
 
 def _positive(where: str, **values: float) -> None:
@@ -59,14 +61,14 @@ class ModelConfig:
     # Where a cell's t = 0 centre offset starts (rvmodel.model): "cell" (LaserNet: the head
     # regresses the whole offset from the cell's point), "segment" / "component": the head
     # regresses the residual from the mean point of the cell's row segment / surface component.
-    anchor: Literal["cell", "segment", "component"] = "cell"
+    anchor: Anchor = "cell"
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "backbone_channels", tuple(int(c) for c in self.backbone_channels))
-        if self.anchor not in ("cell", "segment", "component"):
-            raise ConfigError(f"model.anchor: expected 'cell', 'segment' or 'component', got {self.anchor!r}")
+        if self.anchor not in ANCHORS:
+            raise ConfigError(f"model.anchor: expected one of {ANCHORS}, got {self.anchor!r}")
         if self.fusion not in FUSIONS:
             raise ConfigError(f"model.fusion: expected one of {FUSIONS}, got {self.fusion!r}")
         if self.num_sweeps < 2:

@@ -61,6 +61,7 @@ from rvmodel.segments import (
     COMPONENT_CHANNELS,
     GEOMETRY_CHANNELS,
     component_geometry,
+    mean_offset,
     row_segments,
     segment_geometry,
     segment_mean,
@@ -351,8 +352,8 @@ class RVFuseNet(nn.Module):
             y = self.pool_block(torch.cat((y, segment_mean(y, pool_keys, v)), dim=1))
         box = self.box_head(y) * self.box_scale.to(y.dtype)  # (B, E, H, W)
         if keys is not None and cfg.anchor != "cell":  # the head's centre offset is a residual
-            anchor = (component_geometry(f, v, comp) if comp is not None and cfg.anchor == "component"
-                      else segment_geometry(f, v, keys))[:, :2]  # (B, 2, H, W) to the mean point, ray frame
+            group = comp if comp is not None and cfg.anchor == "component" else keys
+            anchor = mean_offset(f, v, group)  # (B, 2, H, W) to the group's mean point, ray frame
             box = torch.cat((box[:, :2], box[:, 2:4] + anchor.to(box.dtype), box[:, 4:]), dim=1)
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)

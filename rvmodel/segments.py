@@ -62,6 +62,32 @@ def segment_mean(x: Tensor, keys: Tensor, valid: Tensor) -> Tensor:
     return mean.reshape(N, H, W, D).permute(0, 3, 1, 2)
 
 
+def _group_mean(points: Tensor, weight: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:
+    """Per cell, the mean of (NHW, 2) ``points`` weighted by (NHW,) 0/1 ``weight`` over its group
+    (flat keys ``k``), and the groups' cell counts (NHW,) indexed by key."""
+    count = weight.new_zeros(len(k)).index_add(0, k, weight)
+    total = points.new_zeros(len(k), 2).index_add(0, k, points * weight[:, None])
+    return (total / count.clamp(min=1)[:, None])[k], count
+
+
+def _ray_frame(d: Tensor, azimuth: Tensor) -> list[Tensor]:
+    """(NHW, 2) sweep-frame vectors -> [radial, tangential] in each cell's ray frame R(-az) d."""
+    c, s = torch.cos(azimuth), torch.sin(azimuth)
+    return [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]
+
+
+def mean_offset(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
+    """(N, 2, H, W): from each cell to the mean point of its group (row segment or surface
+    component ``keys``), radial and tangential in metres; 0 on empty cells. Channels 0-1 of
+    ``segment_geometry`` / ``component_geometry``."""
+    N, _, H, W = features.shape
+    p, az = cell_geometry(features)
+    pf, vf = p.reshape(-1, 2), valid.reshape(-1).to(p.dtype)
+    mean, _ = _group_mean(pf, vf, keys.reshape(-1))
+    out = torch.stack(_ray_frame(mean - pf, az.reshape(-1)), dim=1) * vf[:, None]  # (NHW, 2)
+    return out.reshape(N, H, W, 2).permute(0, 3, 1, 2)
+
+
 def segment_geometry(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
     """(N, 6, H, W): from each cell to its segment's mean point, first point and last point,
     in metres in the cell's ray frame (radial, tangential); 0 on empty cells."""
@@ -71,19 +97,16 @@ def segment_geometry(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
     v = valid.reshape(-1)
     pf = p.reshape(-1, 2)
     vf = v.to(p.dtype)
-    count = vf.new_zeros(N * H * W).index_add(0, k, vf)
-    mean = (pf.new_zeros(N * H * W, 2).index_add(0, k, pf * vf[:, None]) / count.clamp(min=1)[:, None])[k]
+    mean, _ = _group_mean(pf, vf, k)
     col = torch.arange(W, device=p.device).expand(N, H, W).reshape(-1)
     first = torch.full((N * H * W,), W, dtype=torch.int64, device=p.device).scatter_reduce(
         0, k, torch.where(v, col, W), "amin")[k].clamp(max=W - 1)
     last = torch.full((N * H * W,), -1, dtype=torch.int64, device=p.device).scatter_reduce(
         0, k, torch.where(v, col, -1), "amax")[k].clamp(min=0)
     row_start = k - k % W  # flat index of the row's column 0 (keys are row_base + run, run < W)
-    c, s = torch.cos(az).reshape(-1), torch.sin(az).reshape(-1)
     parts = []
     for q in (mean, pf[row_start + first], pf[row_start + last]):
-        d = q - pf  # (NHW, 2) in the sweep frame -> ray frame R(-az) d
-        parts += [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]
+        parts += _ray_frame(q - pf, az.reshape(-1))  # (NHW, 2) sweep frame -> ray frame
     out = torch.stack(parts, dim=1) * vf[:, None]  # (NHW, 6)
     return out.reshape(N, H, W, GEOMETRY_CHANNELS).permute(0, 3, 1, 2)
 
@@ -132,8 +155,7 @@ def component_geometry(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
     vf = v.to(p.dtype)
     pf = p.reshape(-1, 2)
     size = N * H * W
-    count = vf.new_zeros(size).index_add(0, k, vf)
-    mean = (pf.new_zeros(size, 2).index_add(0, k, pf * vf[:, None]) / count.clamp(min=1)[:, None])  # (size, 2)
+    m, count = _group_mean(pf, vf, k)  # (NHW, 2) the cell's component mean
     inf = torch.tensor(float("inf"), dtype=p.dtype, device=p.device)
 
     def span(x: Tensor) -> tuple[Tensor, Tensor]:  # per cell: min and max of x over its component
@@ -143,9 +165,6 @@ def component_geometry(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
             0, k, torch.where(v, x, -inf.to(x.dtype)), "amax")[k]
         return lo, hi
 
-    m = mean[k]  # (NHW, 2) the cell's component mean
-    c, s = torch.cos(az).reshape(-1), torch.sin(az).reshape(-1)
-    d = m - pf
     z_lo, z_hi = span(z)
     rows = torch.arange(H, device=p.device, dtype=p.dtype).reshape(1, H, 1).expand(N, H, W).reshape(-1)
     r_lo, r_hi = span(rows)
@@ -153,7 +172,7 @@ def component_geometry(features: Tensor, valid: Tensor, keys: Tensor) -> Tensor:
     cc, cs = torch.cos(ca), torch.sin(ca)
     rad_lo, rad_hi = span(cc * pf[:, 0] + cs * pf[:, 1])
     tan_lo, tan_hi = span(-cs * pf[:, 0] + cc * pf[:, 1])
-    parts = [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], z_hi - z_lo, z_hi, r_hi - r_lo + 1,
+    parts = [*_ray_frame(m - pf, az.reshape(-1)), z_hi - z_lo, z_hi, r_hi - r_lo + 1,
              rad_hi - rad_lo, tan_hi - tan_lo, torch.log(count[k].clamp(min=1))]
     out = torch.stack(parts, dim=1)  # (NHW, 8); empty cells hold +-inf spans here
     out = torch.where(v[:, None], out, torch.zeros_like(out))
