@@ -19,6 +19,8 @@ Fusion = Literal["incremental", "late", "early"]
 FUSIONS: tuple[str, ...] = get_args(Fusion)
 Anchor = Literal["cell", "segment", "component"]
 ANCHORS: tuple[str, ...] = get_args(Anchor)
+Frame = Literal["ray", "sensor"]
+FRAMES: tuple[str, ...] = get_args(Frame)
 
 
 def _positive(where: str, **values: float) -> None:
@@ -62,6 +64,12 @@ class ModelConfig:
     # regresses the whole offset from the cell's point), "segment" / "component": the head
     # regresses the residual from the mean point of the cell's row segment / surface component.
     anchor: Anchor = "cell"
+    # The frame the box head predicts headings (yaw, every step) and future motion (t >= 1)
+    # in: "ray" (LaserNet: relative to the cell's azimuth) or "sensor" (the current sensor's
+    # axes; rvmodel.model rotates them into the ray-relative encoding, so loss and decode are
+    # unchanged). The t = 0 centre offset is always in the ray frame.
+    heading_frame: Frame = "ray"
+    motion_frame: Frame = "ray"
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 
@@ -69,6 +77,9 @@ class ModelConfig:
         object.__setattr__(self, "backbone_channels", tuple(int(c) for c in self.backbone_channels))
         if self.anchor not in ANCHORS:
             raise ConfigError(f"model.anchor: expected one of {ANCHORS}, got {self.anchor!r}")
+        for name in ("heading_frame", "motion_frame"):
+            if getattr(self, name) not in FRAMES:
+                raise ConfigError(f"model.{name}: expected one of {FRAMES}, got {getattr(self, name)!r}")
         if self.fusion not in FUSIONS:
             raise ConfigError(f"model.fusion: expected one of {FUSIONS}, got {self.fusion!r}")
         if self.num_sweeps < 2:

@@ -67,7 +67,7 @@ from rvmodel.segments import (
     segment_mean,
     surface_components,
 )
-from rvmodel.targets import encoding_channels
+from rvmodel.targets import AZIMUTH, encoding_channels
 
 
 def input_channels(cfg: ModelConfig) -> int:
@@ -267,6 +267,33 @@ class Backbone(nn.Module):
 # ---------------------------------------------------------------------------- model
 
 
+def sensor_to_ray(box: Tensor, azimuth: Tensor, *, heading: bool, motion: bool) -> Tensor:
+    """Box-head channels with headings and / or future motion in the sensor's axes -> the
+    ray-relative encoding of rvmodel.targets (the heading's doubled angle turned by -2 theta,
+    the motion by -theta; theta: the cell's azimuth).
+
+    box: (B, E, H, W); azimuth: (B, H, W) of the current sweep's cells. Differentiable.
+    """
+    B, E, H, W = box.shape
+    steps = (E - 2) // 4
+    per = box[:, 2:].reshape(B, steps, 4, H, W)
+    parts = [per[:, :, 0:2], per[:, :, 2:4]]
+    if motion:  # t >= 1: (dx_t, dy_t); t = 0 is the centre offset, always ray-relative
+        turned = _rotate_channels(per[:, 1:, 0:2], -azimuth)
+        parts[0] = torch.cat((per[:, :1, 0:2], turned), dim=1)
+    if heading:
+        parts[1] = _rotate_channels(per[:, :, 2:4], -2.0 * azimuth)
+    return torch.cat((box[:, :2], torch.cat(parts, dim=2).reshape(B, 4 * steps, H, W)), dim=1)
+
+
+def _rotate_channels(v: Tensor, angle: Tensor) -> Tensor:
+    """R(angle) applied to channel pairs: v (B, S, 2, H, W), angle (B, H, W)."""
+    c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]  # (B, 1, H, W)
+    x, y = v[:, :, 0], v[:, :, 1]
+    return torch.stack((c * x - s * y, s * x + c * y), dim=2)
+
+
+
 class RVFuseNet(nn.Module):
     """Fusion -> backbone -> three 1x1 heads on the current sweep's image."""
 
@@ -311,6 +338,8 @@ class RVFuseNet(nn.Module):
         box_bias = torch.zeros(encoding_channels(self.cfg.future_steps))
         box_bias[0], box_bias[1] = math.log(4.0), math.log(2.0)
         box_bias[4::4] = 1.0  # cos 2(yaw - theta) = 1 at every step
+        if self.cfg.heading_frame == "sensor":  # yaw = pi / 2: the sensor's forward axis (+y)
+            box_bias[4::4] = -1.0
         nn.init.zeros_(self.cls_head.weight)
         nn.init.normal_(self.box_head.weight, std=1e-3)
         nn.init.normal_(self.sigma_head.weight, std=1e-3)
@@ -355,6 +384,9 @@ class RVFuseNet(nn.Module):
             group = comp if comp is not None and cfg.anchor == "component" else keys
             anchor = mean_offset(f, v, group)  # (B, 2, H, W) to the group's mean point, ray frame
             box = torch.cat((box[:, :2], box[:, 2:4] + anchor.to(box.dtype), box[:, 4:]), dim=1)
+        if cfg.heading_frame == "sensor" or cfg.motion_frame == "sensor":
+            box = sensor_to_ray(box, f[:, AZIMUTH], heading=cfg.heading_frame == "sensor",
+                                motion=cfg.motion_frame == "sensor")
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)
             "box": box,  # (B, E, H, W)

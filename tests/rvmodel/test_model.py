@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -11,8 +13,8 @@ from rvdata.errors import ConfigError
 from rvmodel.config import FUSIONS, TrainConfig
 from rvmodel.data import collate
 from rvmodel.loss import rv_loss
-from rvmodel.model import RVFuseNet, gather_cells
-from rvmodel.targets import build_targets
+from rvmodel.model import RVFuseNet, gather_cells, sensor_to_ray
+from rvmodel.targets import build_targets, decode_cell_boxes
 from tests.rvmodel.samples import make_sample
 
 TINY = Path(__file__).resolve().parents[2] / "pipelines" / "configs" / "train-tiny.toml"
@@ -102,3 +104,36 @@ def test_bf16_autocast_forward_and_backward(tiny: TrainConfig, batch: dict, fusi
     assert torch.isfinite(loss)
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_sensor_frame_head_decodes_to_its_own_angles_and_motion() -> None:
+    """sensor_to_ray: what the head says in the sensor's axes is what the decode returns."""
+    torch.manual_seed(0)
+    B, H, W = 2, 3, 4
+    box = torch.randn(B, 2 + 4 * 7, H, W)
+    azimuth = torch.rand(B, H, W) * 6.0 - 3.0
+    out = sensor_to_ray(box, azimuth, heading=True, motion=True)
+    enc, raw = (t.permute(0, 2, 3, 1).reshape(B * H * W, -1) for t in (out, box))
+    dec = decode_cell_boxes(enc, torch.zeros(len(enc), 2), azimuth.reshape(-1))
+    head_yaw = 0.5 * torch.atan2(raw[:, 5::4], raw[:, 4::4])  # (N, 7) sensor frame
+    dyaw = torch.remainder(dec[..., 4] - head_yaw + math.pi / 2, math.pi) - math.pi / 2
+    assert dyaw.abs().max() < 1e-5
+    head_motion = raw[:, 2:].reshape(-1, 7, 4)[:, 1:, :2]
+    assert torch.allclose(dec[:, 1:, :2] - dec[:, :1, :2], head_motion, atol=1e-5)
+    assert torch.equal(out[:, :4], box[:, :4])  # size and the t = 0 centre offset untouched
+    only_heading = sensor_to_ray(box, azimuth, heading=True, motion=False)
+    assert torch.equal(only_heading[:, 6:8], box[:, 6:8])  # t = 1 motion left ray-relative
+    assert not torch.allclose(only_heading[:, 4:6], box[:, 4:6])
+
+
+def test_sensor_heading_starts_along_the_sensor_forward_axis(tiny: TrainConfig, batch: dict) -> None:
+    from rvmodel.targets import cell_predictions
+
+    torch.manual_seed(0)
+    model = RVFuseNet(replace(tiny.model, heading_frame="sensor")).eval()
+    with torch.no_grad():
+        pred = cell_predictions(model(batch), batch["features"][:, -1], batch["valid"][:, -1])[0]
+    yaw = pred.boxes[:, :, 4]
+    assert torch.allclose(torch.remainder(yaw, math.pi), torch.full_like(yaw, math.pi / 2), atol=0.02)
+    with pytest.raises(ConfigError, match="heading_frame"):
+        replace(tiny.model, heading_frame="world")
