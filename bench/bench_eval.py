@@ -95,7 +95,8 @@ def main() -> None:
     ari = adjusted_rand_score(ref_labels, labels)
     rows.append((f"mean shift {len(centres)} centres", t_ours, "sklearn MeanShift(bin_seeding)", t_ref,
                  f"{len(modes)} vs {len(set(ref_labels.tolist()))} clusters, ARI {ari:.3f}"))
-    t_dec, det = _timed(lambda: decode(cells_boxes, ls, prob, DecodeConfig()), args.repeats)
+    t_dec, det = _timed(lambda: decode(cells_boxes, ls, prob, DecodeConfig(), points_xy=cells_boxes[:, 0, :2]),
+                        args.repeats)
     rows.append((f"decode frame, {len(prob)} cells", t_dec, "-", float("nan"), f"{len(det)} detections of 36"))
 
     print(f"{'case':38s} {'ours (ms)':>10s}  {'reference':32s} {'ref (ms)':>10s} {'speed-up':>9s}  note")

@@ -22,7 +22,18 @@ For each class c (1..C), independently:
    p(c) of the cluster's cells; with ``score_scale_m`` s0 > 0 it is divided by
    1 + mean(s_AT s_CT) / s0^2 over the cells at t = 0 (an rvfuse addition: a box its cells
    are unsure of ranks lower; README "Training recipe", session 5).
-4. Rotated NMS on the t = 0 BEV boxes of the ``pre_nms_top_k`` best clusters: by
+4. With ``refine_faces`` (an rvfuse addition, README "Training recipe", session 7): each
+   cluster's t = 0 box is moved to its own cells' points, one box axis at a time (length
+   along the yaw, then width across it). With q the points' coordinates on the axis from
+   the box centre, lo / hi their ``refine_percentile`` / 100 - ``refine_percentile``
+   percentiles, h the half extent and s the sensor's coordinate (the origin of
+   ``current``): if s > h the + face faces the sensor; if the points also spread along that
+   face over at least ``refine_min_spread`` of its length (else they lie on another face:
+   the end of a far truck seen at a grazing angle) it is seen, and is put at hi, the extent
+   growing to reach lo if the points go past the far face (s < -h: mirrored); otherwise the
+   box only grows to [lo, hi] or moves the least to contain it. The whole trajectory moves with the t = 0 centre and takes the new size. A
+   visible face is where the laser stopped, metres better than a small network's centre.
+5. Rotated NMS on the t = 0 BEV boxes of the ``pre_nms_top_k`` best clusters: by
    descending score, drop every box whose IoU with a kept box exceeds ``nms_iou``; keep at
    most ``max_detections`` (over all classes).
 
@@ -70,6 +81,12 @@ class DecodeConfig:
     min_motion_m: float = 0.5
     scale_aggregation: Literal["fused", "mean"] = "fused"
     score_scale_m: float = 1.0  # 0: score = mean p(c); > 0: ranked by the cells' t = 0 scales too
+    # Step 4 (session 7): held-out AP_0.5 0.42 / 0.35 / 0.20 and AP_0.7 0.01 / 0.11 / 0.07 on
+    # mini_val / seed-1 / seed-2 sets (means of four training seeds) against 0.21 / 0.33 / 0.19
+    # and 0.00 / 0.04 / 0.03 without (README "Training recipe", session 7).
+    refine_faces: bool = True  # faces that face the sensor moved onto the cluster's points
+    refine_percentile: float = 2.0  # robust extremes of the points on each axis (percent)
+    refine_min_spread: float = 0.25  # a face is seen if its points span this share of it
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_threshold <= 1.0:
@@ -82,6 +99,10 @@ class DecodeConfig:
                               "pre_nms_top_k >= 1")
         if self.score_scale_m < 0:
             raise ConfigError(f"decode.score_scale_m: expected >= 0, got {self.score_scale_m!r}")
+        if not 0.0 <= self.refine_min_spread <= 1.0:
+            raise ConfigError(f"decode.refine_min_spread: expected 0..1, got {self.refine_min_spread!r}")
+        if not 0.0 <= self.refine_percentile < 50.0:
+            raise ConfigError(f"decode.refine_percentile: expected 0..50, got {self.refine_percentile!r}")
         if self.min_motion_m < 0:
             raise ConfigError(f"decode.min_motion_m: expected >= 0, got {self.min_motion_m!r}")
         if self.scale_aggregation not in ("fused", "mean"):
@@ -246,6 +267,47 @@ def aggregate_clusters(
     return out, scale, along, score, count.astype(np.int64)
 
 
+# ------------------------------------------------------------------ face refinement
+
+
+def refine_faces(box: NDArray[np.float64], points_xy: NDArray[np.float64], percentile: float,
+                 min_spread: float = 0.25, sensor_xy: tuple[float, float] = (0.0, 0.0)) -> NDArray[np.float64]:
+    """One BEV box (5,) (x, y, l, w, yaw) moved onto its points (P, 2) (module doc, step 4).
+    Fewer than 3 points: the box unchanged."""
+    out = np.array(box, dtype=np.float64)
+    pts = np.asarray(points_xy, dtype=np.float64)
+    if len(pts) < 3:
+        return out
+    c = out[:2].copy()
+    e_len = np.array([math.cos(out[4]), math.sin(out[4])])
+    axes = ((e_len, 2), (np.array([-e_len[1], e_len[0]]), 3))
+    sensor = np.asarray(sensor_xy, dtype=np.float64)
+    spread = [float(np.subtract(*np.percentile(pts @ e, [100.0 - percentile, percentile]))) for e, _ in axes]
+    for a, (e, k) in enumerate(axes):
+        h = 0.5 * out[k]
+        q = (pts - c) @ e
+        lo, hi = np.percentile(q, [percentile, 100.0 - percentile])
+        s = float((sensor - c) @ e)
+        # A face is only seen if the points spread along it: a few points on the other face
+        # (a far object's end) say nothing about where this one is.
+        on_face = spread[1 - a] >= min_spread * out[axes[1 - a][1]]
+        if s > h and on_face:  # the + face faces the sensor: onto hi; grow to lo
+            shift = hi - h
+            new_h = max(h, 0.5 * (hi - lo))
+            c = c + (shift - (new_h - h)) * e
+        elif s < -h and on_face:
+            shift = lo + h
+            new_h = max(h, 0.5 * (hi - lo))
+            c = c + (shift + (new_h - h)) * e
+        else:  # no face on this axis is seen: contain [lo, hi]
+            new_h = max(h, 0.5 * (hi - lo))
+            move = min(0.0, lo + new_h) + max(0.0, hi - new_h)  # the least move that contains it
+            c = c + move * e
+        out[k] = 2.0 * new_h
+    out[:2] = c
+    return out
+
+
 # ----------------------------------------------------------------------------- NMS
 
 
@@ -270,12 +332,15 @@ def rotated_nms(boxes_bev: ArrayLike, scores: ArrayLike, iou_threshold: float) -
 
 
 def decode(
-    boxes: ArrayLike, log_sigma: ArrayLike, class_prob: ArrayLike, config: DecodeConfig | None = None
+    boxes: ArrayLike, log_sigma: ArrayLike, class_prob: ArrayLike, config: DecodeConfig | None = None,
+    *, points_xy: ArrayLike | None = None,
 ) -> Detections:
     """Per-cell predictions of one sample -> Detections (module doc).
 
     boxes (N, T+1, 5) and log_sigma (N, T+1, 2) as rvmodel.targets.CellPredictions;
-    class_prob (N, C+1) with column 0 = background, or (N,) for a single class 1.
+    class_prob (N, C+1) with column 0 = background, or (N,) for a single class 1;
+    points_xy (N, 2): the cells' points in ``current`` (CellPredictions.xy), needed by
+    ``refine_faces``.
     """
     cfg = config or DecodeConfig()
     bx = np.asarray(boxes, dtype=np.float64)
@@ -288,6 +353,13 @@ def decode(
         raise ValueError(f"decode: expected boxes (N, S, 5), log_sigma (N, S, 2), class_prob (N, C+1) "
                          f"with N = {N}; got {bx.shape}, {ls.shape}, {p.shape}")
     S = bx.shape[1]
+    pts = None
+    if cfg.refine_faces:
+        if points_xy is None:
+            raise ValueError("decode: refine_faces needs the cells' points (points_xy)")
+        pts = np.asarray(points_xy, dtype=np.float64)
+        if pts.shape != (N, 2):
+            raise ValueError(f"decode: points_xy must be (N, 2) with N = {N}, got {pts.shape}")
     finite = np.all(np.isfinite(bx[:, 0, :]), axis=1) & np.all(np.isfinite(ls), axis=(1, 2))
     parts: list[Detections] = []
     for c in range(1, p.shape[1]):
@@ -298,6 +370,13 @@ def decode(
         out, scale, along, score, count = aggregate_clusters(
             bx[sel], ls[sel], p[sel, c], labels, len(modes), cfg)
         ok = np.flatnonzero((count >= cfg.min_cells) & np.all(np.isfinite(out), axis=(1, 2)))
+        if pts is not None:
+            cluster_pts = pts[sel]
+            for g in ok:
+                moved = refine_faces(out[g, 0], cluster_pts[labels == g], cfg.refine_percentile,
+                                     cfg.refine_min_spread)
+                out[g, :, :2] += moved[:2] - out[g, 0, :2]
+                out[g, :, 2:4] = moved[2:4]
         ok = ok[np.argsort(-score[ok], kind="stable")[: cfg.pre_nms_top_k]]
         keep = ok[rotated_nms(out[ok, 0], score[ok], cfg.nms_iou)]
         parts.append(Detections(out[keep], scale[keep], along[keep], score[keep],

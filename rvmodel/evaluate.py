@@ -95,7 +95,7 @@ def predict(model: torch.nn.Module, cache: Any, indices: Sequence[int] | np.ndar
             preds = cell_predictions(outputs, on_dev["features"][:, -1], on_dev["valid"][:, -1])
         for i, sample, p in zip(chunk, samples, preds, strict=True):
             det = decode(p.boxes.cpu().numpy(), p.log_sigma.cpu().numpy(), p.class_prob.cpu().numpy(),
-                         decode_config)
+                         decode_config, points_xy=p.xy.cpu().numpy())
             yield i, sample, det
         if progress is not None:
             progress(min(start + batch_size, len(idx)), len(idx))

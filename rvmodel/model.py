@@ -37,6 +37,13 @@ joined across steep rows, eight geometry channels per sweep or the pooling group
 ``anchor`` ("segment" / "component", default "cell"): the t = 0 centre offset as a residual
 from the run's or component's mean point. Measured and not kept: detection inside the seed
 spread or worse, forecasts worse (README "Training recipe", session 6).
+``heading_frame`` / ``motion_frame`` ("ray" default, or "sensor"; session 7, off): the box head
+predicts yaw (every step) and future motion in the current sensor's axes, turned into the
+ray-relative encoding by ``sensor_to_ray`` (the t = 0 centre offset stays ray-relative; loss and
+decode unchanged). The ray frame makes a heading that is constant in the sensor's axes (traffic
+along the ego's road) a function of the cell's column; in the sensor frame the median yaw
+error of matched boxes fell 0.19 -> 0.04 rad and held-out AP_0.7 rose 2-6x on two larger
+sets, but AP_0.5 on mini_val fell: not kept (README "Training recipe", session 7).
 Training (rvmodel.loss): L_cls + 0.3 L_reg (the paper's 1 + 1 left the classifier
 under-trained: cell recall 0.2 on cars at p >= 0.5), disentangled corners, alpha_t = 0.3 (``data.crop_jitter_deg`` exists
 but is off: it cost held-out AP on the ablation's scenes). Short runs (train-tiny) keep the

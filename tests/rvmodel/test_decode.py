@@ -15,10 +15,13 @@ from rvmodel.decode import (
     aggregate_clusters,
     decode,
     mean_shift,
+    refine_faces,
     rotated_nms,
 )
 from rvmodel.metrics import EvalConfig, MetricAccumulator, bev_iou
 from tests.rvmodel.eval_factories import cells_from_ground_truth, make_ground_truth
+
+RAW = DecodeConfig(refine_faces=False)  # synthesised cells have boxes but no points
 
 
 def test_mean_shift_separates_blobs_and_merges_within_bandwidth() -> None:
@@ -89,7 +92,7 @@ def test_decode_synthesised_predictions_returns_ground_truth(noise_m: float) -> 
     for seed in range(3):
         gt = make_ground_truth(9, seed=seed)
         boxes, ls, prob = cells_from_ground_truth(gt, noise_m=noise_m, seed=seed)
-        det = decode(boxes, ls, prob, DecodeConfig())
+        det = decode(boxes, ls, prob, RAW)
         assert len(det) == 9
         assert np.all(det.label == 1)
         assert np.all(det.num_cells == 25)
@@ -109,17 +112,62 @@ def test_decode_synthesised_predictions_returns_ground_truth(noise_m: float) -> 
 def test_decode_threshold_min_cells_and_shapes() -> None:
     gt = make_ground_truth(4, seed=1)
     boxes, ls, prob = cells_from_ground_truth(gt, seed=1)
-    assert len(decode(boxes, ls, prob, DecodeConfig(score_threshold=1.0))) == 0
-    assert len(decode(boxes, ls, prob, DecodeConfig(min_cells=26))) == 0
-    det = decode(boxes, ls, prob[:, 1])  # (N,) probabilities: single class
+    assert len(decode(boxes, ls, prob, DecodeConfig(score_threshold=1.0, refine_faces=False))) == 0
+    assert len(decode(boxes, ls, prob, DecodeConfig(min_cells=26, refine_faces=False))) == 0
+    det = decode(boxes, ls, prob[:, 1], RAW)  # (N,) probabilities: single class
     assert len(det) == 4
     assert det.boxes.shape == (4, 7, 5)
     assert det.scale_m.shape == (4, 7, 2)
-    assert len(decode(boxes, ls, prob, DecodeConfig(max_detections=2))) == 2
-    empty = decode(np.zeros((0, 7, 5)), np.zeros((0, 7, 2)), np.zeros((0, 2)))
+    assert len(decode(boxes, ls, prob, DecodeConfig(max_detections=2, refine_faces=False))) == 2
+    empty = decode(np.zeros((0, 7, 5)), np.zeros((0, 7, 2)), np.zeros((0, 2)), points_xy=np.zeros((0, 2)))
     assert isinstance(empty, Detections)
     assert len(empty) == 0
     with pytest.raises(ValueError, match="decode"):
         decode(boxes[:, :, :4], ls, prob)
     with pytest.raises(ConfigError, match="score_threshold"):
         DecodeConfig(score_threshold=2.0)
+
+
+def test_refine_faces_puts_the_visible_face_on_the_points() -> None:
+    # A 7 m x 2.4 m truck ahead, heading away (yaw pi/2): the laser sees its rear face only.
+    rear = np.stack([np.linspace(-1.2, 1.2, 13), np.full(13, 16.5)], axis=1)
+    got = refine_faces(np.array([0.3, 18.0, 5.0, 2.0, math.pi / 2]), rear, percentile=0.0)
+    # Along: the rear face (facing the sensor) moves onto the points, the length it cannot
+    # see stays; across: no face there faces the sensor, the box grows to the face's width.
+    np.testing.assert_allclose(got, [0.0, 19.0, 5.0, 2.4, math.pi / 2], atol=1e-9)
+    # A car beside the sensor's line of sight (yaw 0 at y = 10): its near side is seen whole.
+    side = np.stack([np.linspace(-2.25, 2.25, 19), np.full(19, 9.1)], axis=1)
+    got = refine_faces(np.array([0.5, 10.5, 3.5, 1.8, 0.0]), side, percentile=0.0)
+    np.testing.assert_allclose(got, [0.0, 10.0, 4.5, 1.8, 0.0], atol=1e-9)
+    box = np.array([1.0, 2.0, 4.0, 2.0, 0.3])
+    np.testing.assert_array_equal(refine_faces(box, side[:2], percentile=0.0), box)  # < 3 points
+    with pytest.raises(ConfigError, match="refine_percentile"):
+        DecodeConfig(refine_percentile=50.0)
+
+
+def test_decode_refines_clusters_and_moves_their_trajectories() -> None:
+    side = np.stack([np.linspace(-2.25, 2.25, 25), np.full(25, 9.1)], axis=1)  # cells' points
+    box = np.zeros((25, 7, 5))
+    box[:, :, 0] = 0.5 + np.arange(7) * 1.0  # moving along x, 1 m per step
+    box[:, :, 1], box[:, :, 2], box[:, :, 3] = 10.5, 3.5, 1.8
+    ls, prob = np.zeros((25, 7, 2)), np.full(25, 0.9)
+    plain = decode(box, ls, prob, RAW)
+    np.testing.assert_allclose(plain.boxes[0, 0], [0.5, 10.5, 3.5, 1.8, 0.0], atol=1e-9)
+    cfg = DecodeConfig(refine_faces=True, refine_percentile=0.0)
+    det = decode(box, ls, prob, cfg, points_xy=side)
+    np.testing.assert_allclose(det.boxes[0, 0], [0.0, 10.0, 4.5, 1.8, 0.0], atol=1e-9)
+    np.testing.assert_allclose(det.boxes[0, :, :2] - plain.boxes[0, :, :2], [[-0.5, -0.5]] * 7, atol=1e-9)
+    assert np.all(det.boxes[0, :, 2] == 4.5)
+    with pytest.raises(ValueError, match="points_xy"):
+        decode(box, ls, prob, cfg)
+    assert DecodeConfig().refine_faces  # the default decoding refines
+
+
+def test_refine_faces_ignores_a_face_its_points_do_not_spread_along() -> None:
+    # A far truck (yaw 0, 7.7 m x 2.4 m, the sensor ahead-right of its end): five returns
+    # near one corner of the end face; the near side faces the sensor but holds none of them.
+    end = np.stack([np.full(5, -44.8), np.linspace(7.16, 7.41, 5)], axis=1)
+    box = np.array([-48.57, 6.41, 7.7, 2.39, 0.0])
+    got = refine_faces(box, end, percentile=2.0)
+    np.testing.assert_allclose(got, box, atol=1e-9)  # inside the box, no face seen: unchanged
+    assert refine_faces(box, end, percentile=2.0, min_spread=0.0)[1] > 7.5  # what snapping did

@@ -183,7 +183,7 @@ def test_oracle_cell_predictions_on_a_real_cache_give_perfect_metrics(tiny_eval_
     acc = MetricAccumulator(EvalConfig())
     for i in range(len(cache)):
         s = cache[i]
-        det = decode(*cells_from_sample(s, seed=i))
+        det = decode(*cells_from_sample(s, seed=i), DecodeConfig(refine_faces=False))
         acc.add(det_boxes=det.boxes, det_scores=det.score, det_labels=det.label, boxes=s["boxes"],
                 box_valid=s["box_valid"], box_class=s["box_class"], box_num_points=s["box_num_points"],
                 ego_speed_mps=0.0)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rvmodel.decode import decode
+from rvmodel.decode import DecodeConfig, decode
 from rvmodel.export_mcap import (
     GT_TOPIC,
     POINTS_TOPIC,
@@ -22,7 +22,7 @@ def _items(num: int, with_det: bool, same_time: bool = False):
         det = None
         if with_det:
             gt = {k: sample[k] for k in ("boxes", "box_valid", "box_class", "box_num_points")}
-            det = decode(*cells_from_ground_truth(gt, seed=s))
+            det = decode(*cells_from_ground_truth(gt, seed=s), DecodeConfig(refine_faces=False))
         t_us = 1_000_000 if same_time else 1_000_000 + 100_000 * s
         yield sample, t_us, det
 

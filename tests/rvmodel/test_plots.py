@@ -27,7 +27,7 @@ def test_bev_picture_shows_ground_truth_predictions_and_uncertainty(tmp_path) ->
     gt = {k: sample[k] for k in ("boxes", "box_valid", "box_class", "box_num_points")}
     boxes, ls, prob = cells_from_ground_truth(gt, noise_m=0.2, log_sigma=-0.5, seed=1)
     boxes[..., :2] += 0.8  # predictions offset from the ground truth so both colours show
-    det = decode(boxes, ls, prob, DecodeConfig(scale_aggregation="mean"))
+    det = decode(boxes, ls, prob, DecodeConfig(scale_aggregation="mean", refine_faces=False))
     assert len(det) == 4
     xyz, _ = sweep_points(sample, -1)
     out = plot_bev(tmp_path / "bev.png", gt_boxes=sample["boxes"], gt_valid=sample["box_valid"],

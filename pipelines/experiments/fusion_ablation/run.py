@@ -196,7 +196,7 @@ def evaluate_runs(exp: Experiment, cache_url: str, runs: dict[str, Path]) -> dic
 
 
 def _same_eval(exp: Experiment, eval_dir: Path) -> bool:
-    """An earlier metrics.json measured with this experiment's [eval] settings."""
+    """An earlier metrics.json measured with this experiment's [eval] settings and decoding."""
     path = eval_dir / "metrics.json"
     if not path.exists():
         return False
@@ -205,7 +205,14 @@ def _same_eval(exp: Experiment, eval_dir: Path) -> bool:
     return (tuple(c.get("ap_ious", ())) == exp.eval_ap_ious and c.get("l2_iou") == exp.eval_l2_iou
             and tuple(m.get("splits", ())) == exp.eval_splits and tuple(m.get("scenes", ())) == exp.eval_scenes
             and m.get("max_samples") == exp.eval_max_samples and "heldout_loss" in m
-            and "l2_zero_motion_m" in m.get("mean", {}))
+            and "l2_zero_motion_m" in m.get("mean", {}) and m.get("decode") == _decode_dict())
+
+
+def _decode_dict() -> dict[str, Any]:
+    """The decoding the evaluation uses now (a changed default re-evaluates old runs)."""
+    from rvmodel.decode import DecodeConfig
+
+    return asdict(DecodeConfig())
 
 
 def evaluate_cropped(exp: Experiment, cache: Any, run_dir: Path, eval_dir: Path, *, name: str) -> dict[str, Any]:
