@@ -25,9 +25,9 @@ For each class c (1..C), independently:
 4. With ``refine_faces`` (an rvfuse addition, README "Training recipe", session 7): each
    cluster's t = 0 box is moved to its own cells' points, one box axis at a time (length
    along the yaw, then width across it). With q the points' coordinates on the axis from
-   the box centre, lo / hi their ``refine_percentile`` / 100 - ``refine_percentile``
-   percentiles, h the half extent and s the sensor's coordinate (the origin of
-   ``current``): if s > h the + face faces the sensor; if the points also spread along that
+   the box centre, lo / hi their robust extremes (the (k+1)-th smallest / largest of n, k =
+   max(1, n ``refine_percentile`` / 100): one stray return never places a face), h the
+   half extent and s the sensor's coordinate (the origin of ``current``): if s > h the + face faces the sensor; if the points also spread along that
    face over at least ``refine_min_spread`` of its length (else they lie on another face:
    the end of a far truck seen at a grazing angle) it is seen, and is put at hi, the extent
    growing to reach lo if the points go past the far face (s < -h: mirrored); otherwise the
@@ -81,11 +81,11 @@ class DecodeConfig:
     min_motion_m: float = 0.5
     scale_aggregation: Literal["fused", "mean"] = "fused"
     score_scale_m: float = 1.0  # 0: score = mean p(c); > 0: ranked by the cells' t = 0 scales too
-    # Step 4 (session 7): held-out AP_0.5 0.42 / 0.35 / 0.20 and AP_0.7 0.01 / 0.11 / 0.07 on
+    # Step 4 (session 7): held-out AP_0.5 0.40 / 0.35 / 0.20 and AP_0.7 0.01 / 0.10 / 0.06 on
     # mini_val / seed-1 / seed-2 sets (means of four training seeds) against 0.21 / 0.33 / 0.19
     # and 0.00 / 0.04 / 0.03 without (README "Training recipe", session 7).
     refine_faces: bool = True  # faces that face the sensor moved onto the cluster's points
-    refine_percentile: float = 2.0  # robust extremes of the points on each axis (percent)
+    refine_percentile: float = 2.0  # robust extremes: at least 1, else this share (percent), left out
     refine_min_spread: float = 0.25  # a face is seen if its points span this share of it
 
     def __post_init__(self) -> None:
@@ -282,11 +282,20 @@ def refine_faces(box: NDArray[np.float64], points_xy: NDArray[np.float64], perce
     e_len = np.array([math.cos(out[4]), math.sin(out[4])])
     axes = ((e_len, 2), (np.array([-e_len[1], e_len[0]]), 3))
     sensor = np.asarray(sensor_xy, dtype=np.float64)
-    spread = [float(np.subtract(*np.percentile(pts @ e, [100.0 - percentile, percentile]))) for e, _ in axes]
+    # Robust extremes: the (k+1)-th smallest and largest, k = max(1, n * percentile / 100):
+    # one stray return (a ground cell the classifier took) never places a face.
+    n = len(pts)
+    k_out = min(max(1, int(n * percentile / 100.0)), (n - 1) // 2)
+
+    def extremes(q: NDArray[np.float64]) -> tuple[float, float]:
+        srt = np.sort(q)
+        return float(srt[k_out]), float(srt[n - 1 - k_out])
+
+    spread = [float(np.subtract(*extremes(pts @ e)[::-1])) for e, _ in axes]
     for a, (e, k) in enumerate(axes):
         h = 0.5 * out[k]
         q = (pts - c) @ e
-        lo, hi = np.percentile(q, [percentile, 100.0 - percentile])
+        lo, hi = extremes(q)
         s = float((sensor - c) @ e)
         # A face is only seen if the points spread along it: a few points on the other face
         # (a far object's end) say nothing about where this one is.

@@ -130,15 +130,21 @@ def test_decode_threshold_min_cells_and_shapes() -> None:
 
 def test_refine_faces_puts_the_visible_face_on_the_points() -> None:
     # A 7 m x 2.4 m truck ahead, heading away (yaw pi/2): the laser sees its rear face only.
-    rear = np.stack([np.linspace(-1.2, 1.2, 13), np.full(13, 16.5)], axis=1)
+    # Two laser rows hit each face, so every point has a twin (one return alone never counts).
+    rear = np.tile(np.stack([np.linspace(-1.2, 1.2, 13), np.full(13, 16.5)], axis=1), (2, 1))
     got = refine_faces(np.array([0.3, 18.0, 5.0, 2.0, math.pi / 2]), rear, percentile=0.0)
     # Along: the rear face (facing the sensor) moves onto the points, the length it cannot
     # see stays; across: no face there faces the sensor, the box grows to the face's width.
     np.testing.assert_allclose(got, [0.0, 19.0, 5.0, 2.4, math.pi / 2], atol=1e-9)
     # A car beside the sensor's line of sight (yaw 0 at y = 10): its near side is seen whole.
-    side = np.stack([np.linspace(-2.25, 2.25, 19), np.full(19, 9.1)], axis=1)
+    side = np.tile(np.stack([np.linspace(-2.25, 2.25, 19), np.full(19, 9.1)], axis=1), (2, 1))
     got = refine_faces(np.array([0.5, 10.5, 3.5, 1.8, 0.0]), side, percentile=0.0)
     np.testing.assert_allclose(got, [0.0, 10.0, 4.5, 1.8, 0.0], atol=1e-9)
+    # One stray return 1.5 m in front of the near side (a ground cell taken for the car)
+    # neither moves the face nor widens the box.
+    stray = np.concatenate([side, [[1.0, 7.6]]])
+    np.testing.assert_allclose(refine_faces(np.array([0.5, 10.5, 3.5, 1.8, 0.0]), stray, percentile=2.0),
+                               [0.0, 10.0, 4.5, 1.8, 0.0], atol=1e-9)
     box = np.array([1.0, 2.0, 4.0, 2.0, 0.3])
     np.testing.assert_array_equal(refine_faces(box, side[:2], percentile=0.0), box)  # < 3 points
     with pytest.raises(ConfigError, match="refine_percentile"):
@@ -146,7 +152,8 @@ def test_refine_faces_puts_the_visible_face_on_the_points() -> None:
 
 
 def test_decode_refines_clusters_and_moves_their_trajectories() -> None:
-    side = np.stack([np.linspace(-2.25, 2.25, 25), np.full(25, 9.1)], axis=1)  # cells' points
+    face = np.stack([np.linspace(-2.25, 2.25, 12), np.full(12, 9.1)], axis=1)
+    side = np.concatenate([face, face, face[:1]])  # 25 cells' points, each seen twice or more
     box = np.zeros((25, 7, 5))
     box[:, :, 0] = 0.5 + np.arange(7) * 1.0  # moving along x, 1 m per step
     box[:, :, 1], box[:, :, 2], box[:, :, 3] = 10.5, 3.5, 1.8
