@@ -27,7 +27,7 @@ from tests.fixtures.cache import make_cache, real_samples
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "pipelines" / "configs" / "train-tiny.toml"
-OVERFIT_STEPS = 450
+OVERFIT_STEPS = 400
 MIN_AP_07 = 0.8
 MAX_L2_3S_M = 0.5
 
@@ -76,7 +76,8 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
     # regression_weight 0.1 and no segments all 19: AP_0.7 1.00, but held out it forecasts no
     # better than standing still). Session 4's recipe: 0.67 / 0.72 / 0.32 m (README: Training
     # recipe). The paper's objective as first written (alpha_t = 4, plain KL) reached AP_0.7
-    # 0.02 after 600 steps (issue 14).
+    # 0.02 after 600 steps (issue 14). Session 7: 400 steps (was 450) keep AP_0.7 0.84 with
+    # the face refinement, L2 at 3 s 0.35 m, in 52 s on one quiet core (the issue: < 60 s).
     assert m["ap"]["0.7"] >= MIN_AP_07, got
     assert m["l2_m"]["3"] is not None, got
     assert m["l2_m"]["3"] <= MAX_L2_3S_M, got
