@@ -23,16 +23,18 @@ For each class c (1..C), independently:
    1 + mean(s_AT s_CT) / s0^2 over the cells at t = 0 (an rvfuse addition: a box its cells
    are unsure of ranks lower; README "Training recipe", session 5).
 4. With ``refine_faces`` (an rvfuse addition, README "Training recipe", session 7): each
-   cluster's t = 0 box is moved to its own cells' points, one box axis at a time (length
-   along the yaw, then width across it). With q the points' coordinates on the axis from
+   cluster's t = 0 box is moved onto its own cells' points, one box axis at a time (length
+   along the yaw, then width across it). Let q be the points' coordinates on the axis from
    the box centre, lo / hi their robust extremes (the (k+1)-th smallest / largest of n, k =
-   max(1, n ``refine_percentile`` / 100): one stray return never places a face), h the
-   half extent and s the sensor's coordinate (the origin of ``current``): if s > h the + face faces the sensor; if the points also spread along that
-   face over at least ``refine_min_spread`` of its length (else they lie on another face:
-   the end of a far truck seen at a grazing angle) it is seen, and is put at hi, the extent
-   growing to reach lo if the points go past the far face (s < -h: mirrored); otherwise the
-   box only grows to [lo, hi] or moves the least to contain it. The whole trajectory moves with the t = 0 centre and takes the new size. A
-   visible face is where the laser stopped, metres better than a small network's centre.
+   max(1, n ``refine_percentile`` / 100): one stray return never places a face), h the half
+   extent and s the sensor's coordinate (the origin of ``current``). If s > h the + face
+   faces the sensor; if the points also spread along that face over at least
+   ``refine_min_spread`` of its length (else they lie on another face: the end of a far
+   truck seen at a grazing angle), it is seen: it is put at hi, and the extent grows to reach
+   lo if the points go past the far face (s < -h: mirrored). Otherwise the box only grows to
+   [lo, hi] or moves the least to contain it. The whole trajectory moves with the t = 0
+   centre and takes the new size. A seen face is where the laser stopped: centimetres, where
+   a small network's per-cell centres scatter by metres.
 5. Rotated NMS on the t = 0 BEV boxes of the ``pre_nms_top_k`` best clusters: by
    descending score, drop every box whose IoU with a kept box exceeds ``nms_iou``; keep at
    most ``max_detections`` (over all classes).
@@ -291,7 +293,10 @@ def refine_faces(box: NDArray[np.float64], points_xy: NDArray[np.float64], perce
         srt = np.sort(q)
         return float(srt[k_out]), float(srt[n - 1 - k_out])
 
-    spread = [float(np.subtract(*extremes(pts @ e)[::-1])) for e, _ in axes]
+    spread = []  # the points' extent along each axis
+    for e, _ in axes:
+        lo_e, hi_e = extremes(pts @ e)
+        spread.append(hi_e - lo_e)
     for a, (e, k) in enumerate(axes):
         h = 0.5 * out[k]
         q = (pts - c) @ e
