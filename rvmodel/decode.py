@@ -293,14 +293,12 @@ def refine_faces(box: NDArray[np.float64], points_xy: NDArray[np.float64], perce
         srt = np.sort(q)
         return float(srt[k_out]), float(srt[n - 1 - k_out])
 
-    spread = []  # the points' extent along each axis
-    for e, _ in axes:
-        lo_e, hi_e = extremes(pts @ e)
-        spread.append(hi_e - lo_e)
+    ext = [extremes(pts @ e) for e, _ in axes]  # per axis, in the sensor's frame
+    spread = [hi_e - lo_e for lo_e, hi_e in ext]  # the points' extent along each axis
     for a, (e, k) in enumerate(axes):
         h = 0.5 * out[k]
-        q = (pts - c) @ e
-        lo, hi = extremes(q)
+        origin = float(c @ e)  # moves along this axis only: the other axis' move is orthogonal
+        lo, hi = ext[a][0] - origin, ext[a][1] - origin
         s = float((sensor - c) @ e)
         # A face is only seen if the points spread along it: a few points on the other face
         # (a far object's end) say nothing about where this one is.

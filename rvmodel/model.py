@@ -74,7 +74,7 @@ from rvmodel.segments import (
     segment_mean,
     surface_components,
 )
-from rvmodel.targets import AZIMUTH, encoding_channels
+from rvmodel.targets import AZIMUTH, encoding_channels, rotate
 
 
 def input_channels(cfg: ModelConfig) -> int:
@@ -294,11 +294,8 @@ def sensor_to_ray(box: Tensor, azimuth: Tensor, *, heading: bool, motion: bool) 
 
 
 def _rotate_channels(v: Tensor, angle: Tensor) -> Tensor:
-    """R(angle) applied to channel pairs: v (B, S, 2, H, W), angle (B, H, W)."""
-    c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]  # (B, 1, H, W)
-    x, y = v[:, :, 0], v[:, :, 1]
-    return torch.stack((c * x - s * y, s * x + c * y), dim=2)
-
+    """rvmodel.targets.rotate on channel pairs: v (B, S, 2, H, W), angle (B, H, W)."""
+    return rotate(v.movedim(2, -1), angle[:, None]).movedim(-1, 2)
 
 
 class RVFuseNet(nn.Module):
