@@ -70,6 +70,10 @@ class ModelConfig:
     # unchanged). The t = 0 centre offset is always in the ray frame.
     heading_frame: Frame = "ray"
     motion_frame: Frame = "ray"
+    # Incremental fusion only: the fused image also carries, for every past sweep k, its
+    # direct current_offset[k] and hit (4 (K-1) channels, as Late fusion gathers them): the
+    # displacement over 0.1-0.4 s seen at once, besides the recurrence over 0.1 s steps.
+    direct_offsets: bool = False
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 
@@ -119,6 +123,11 @@ class LossConfig:
     # gradient shrinks as 1 / sigma: a growing sigma absorbs the error).
     scale_weight_power: float = 1.0
     detach_future_origin: bool = True  # future steps do not move the t = 0 box (rvmodel.targets)
+    # Training only: a future step's centre is the predicted motion added to the *true* t = 0
+    # centre, so the motion head learns the object's displacement and not, besides it, the
+    # cell's t = 0 centre error (rvmodel.loss; with detach_future_origin, else the future
+    # steps still pull the t = 0 centre).
+    future_from_true_origin: bool = False
     # Object j's loss (the mean over its cells) weighs |cells(j)| ** p: 0 is the paper's
     # 1/M sum_j (every object alike), 1 the mean over all foreground cells (rvmodel.loss).
     cell_weight_power: float = 0.0

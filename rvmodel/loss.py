@@ -44,6 +44,9 @@ alpha / beta values, it sets them "using cross-validation"):
   signal from the start.
 * ``detach_future_origin``: a future step's box is its own motion added to a detached copy of
   the t = 0 centre and size (rvmodel.targets), so forecasting errors never move detections.
+* ``future_from_true_origin`` (training only): the future centres are the predicted motion
+  added to the true t = 0 centre instead, so a future step's loss is its motion error alone
+  (with the predicted origin the motion head also chases each cell's t = 0 centre error).
 * The model's scale head reads detached features (rvmodel.model), and the future steps'
   motion and scales are parameterised in units of ``motion_scale_m`` per step.
 
@@ -170,6 +173,9 @@ def regression_loss_sum(box_enc: Tensor, log_sigma: Tensor, targets: CellTargets
                              detach_future_origin=cfg.detach_future_origin)  # (N, T+1, 5)
     obj = targets.fg_object
     gt, along = targets.obj_boxes[obj], targets.obj_along_rad[obj]  # (N, T+1, 5), (N, T+1)
+    if cfg.future_from_true_origin:  # future centres = true c_0 + predicted motion
+        moved = pred[:, 1:, :2] + (gt[:, :1, :2] - pred[:, :1, :2]).detach()  # (N, T, 2)
+        pred = torch.cat((pred[:, :1], torch.cat((moved, pred[:, 1:, 2:]), dim=-1)), dim=1)
     if cfg.disentangle_corners:  # the mean of one corner KL per parameter group
         kl = disentangled_corner_kl(pred, ls, gt, along, cfg)
     else:

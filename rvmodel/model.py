@@ -176,14 +176,15 @@ class IncrementalFusion(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        self.out_channels = cfg.encoder_channels
+        self.d, self.direct = cfg.encoder_channels, cfg.direct_offsets
+        self.out_channels = self.d + 4 * (cfg.num_sweeps - 1) * int(cfg.direct_offsets)
         self.encoder = SweepEncoder(input_channels(cfg) + cfg.encoder_channels + 1 + 3, cfg)
 
     def forward(self, x: Tensor, batch: dict[str, Tensor]) -> Tensor:
         B, K, _, H, W = x.shape  # x: (B, K, C_in, H, W)
         offset = batch["warp_offset"]  # (B, K-1, 3, H, W), already normalised
         index = batch["warp_index"]  # (B, K-1, H, W)
-        h = x.new_zeros(B, self.out_channels, H, W)  # no history before sweep 0
+        h = x.new_zeros(B, self.d, H, W)  # no history before sweep 0
         hit = x.new_zeros(B, 1, H, W)
         off = x.new_zeros(B, 3, H, W)
         for k in range(K):
@@ -191,7 +192,12 @@ class IncrementalFusion(nn.Module):
                 h, hit = gather_cells(h, index[:, k - 1])  # (B, D, H, W) h_{k-1} in view k
                 off = offset[:, k - 1]  # (B, 3, H, W)
             h = self.encoder(torch.cat((x[:, k], h, hit, off), dim=1))  # (B, D, H, W)
-        return h
+        if not self.direct:
+            return h
+        parts = [h]
+        for k in range(K - 1):  # (B, 4, H, W) per past sweep: hit, then the offset into current
+            parts += [(batch["current_index"][:, k] >= 0)[:, None].to(h.dtype), batch["current_offset"][:, k]]
+        return torch.cat(parts, dim=1)  # (B, D + 4 (K-1), H, W)
 
 
 class LateFusion(nn.Module):

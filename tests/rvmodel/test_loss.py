@@ -161,6 +161,36 @@ def test_a_future_error_never_moves_the_detection() -> None:
     assert float(coupled[2:4].abs().max()) > 0.01  # without the detach the t = 0 centre is pulled
 
 
+def test_future_steps_from_the_true_origin_judge_the_motion_alone() -> None:
+    # The t = 0 centre 1.5 m off along the ray, the motion exact: with the predicted origin
+    # every future step is 1.5 m off and its loss pulls the motion head to cancel that error;
+    # from the true origin the future steps are exact (only the t = 0 term is left).
+    tg, enc = _targets([1], [0.0])
+    ls = torch.zeros((1, 14, 1, 1))
+
+    def future_grad(cfg: LossConfig, motion_error_m: float = 0.0) -> tuple[float, torch.Tensor]:
+        e = enc.clone()
+        e[0, 2] += 1.5
+        e[0, 2 + 4 * 3 + 1] += motion_error_m  # step 3's motion off across the ray
+        e.requires_grad_(True)
+        s, _ = regression_loss_sum(e, ls, tg, cfg)
+        s.backward()
+        assert e.grad is not None
+        return float(s.detach()), e.grad[0, :, 0, 0]
+
+    v_pred, g_pred = future_grad(LossConfig(future_from_true_origin=False))
+    v_true, g_true = future_grad(LossConfig(future_from_true_origin=True))
+    motion = [2 + 4 * t + a for t in range(1, 7) for a in (0, 1)]
+    assert float(g_pred[motion].abs().max()) > 0.01
+    assert float(g_true[motion].abs().max()) < 1e-5
+    assert v_true < v_pred
+    torch.testing.assert_close(g_true[2:4], g_pred[2:4])  # t = 0 learns the same either way
+    # A motion error trains the motion alone: the t = 0 centre's gradient is its own term's.
+    _, g_err = future_grad(LossConfig(future_from_true_origin=True), motion_error_m=3.0)
+    assert float(g_err[2 + 4 * 3 + 1].abs()) > 0.01
+    torch.testing.assert_close(g_err[2:4], g_true[2:4])
+
+
 def test_beta_nll_leaves_the_loss_value_and_the_scale_gradient_of_the_plain_kl() -> None:
     def run(power: float) -> tuple[float, torch.Tensor]:
         tg, enc = _targets([1], [0.0])

@@ -86,6 +86,19 @@ def test_each_fusion_reads_only_its_own_index_maps(tiny: TrainConfig, batch: dic
     assert not torch.allclose(model({**batch, used: torch.full_like(batch[used], -1)})["box"], ref)
 
 
+def test_direct_offsets_give_incremental_fusion_the_current_offsets(tiny: TrainConfig, batch: dict) -> None:
+    cfg = replace(tiny.model, direct_offsets=True)
+    torch.manual_seed(0)
+    model = RVFuseNet(cfg).eval()
+    K = cfg.num_sweeps
+    assert model.fusion.out_channels == cfg.encoder_channels + 4 * (K - 1)
+    ref = model(batch)["box"]
+    moved = {**batch, "current_offset": batch["current_offset"] + 1.0}
+    assert not torch.allclose(model(moved)["box"], ref)  # read now (without: test above)
+    plain = {**batch, "current_index": torch.full_like(batch["current_index"], -1)}
+    assert not torch.allclose(model(plain)["box"], ref)  # the hit channels too
+
+
 def test_width_must_fit_the_scales(tiny: TrainConfig, batch: dict) -> None:
     bad = {k: v[..., :126] if k in ("features", "valid") else v for k, v in batch.items()}
     with pytest.raises(ConfigError, match="not a multiple of 4"):
