@@ -6,7 +6,8 @@ the LaserNet-like multi-scale backbone, the heads and the full model.
 
 Fusion (K sweeps, 0 = oldest, K-1 = current; enc is ONE encoder shared by all sweeps):
 * Incremental: h_0 = enc([x_0, 0, 0, 0]); h_k = enc([x_k, gather(h_{k-1}, warp_index[k-1]),
-  hit, warp_offset[k-1]]) in sweep k's own viewpoint; h_{K-1} is the fused image.
+  hit, warp_offset[k-1]]) in sweep k's own viewpoint; h_{K-1} is the fused image (with
+  ``direct_offsets``: [h_{K-1}, hit_k, current_offset[k] for k < K-1], below).
 * Late: e_k = enc(x_k) in each own viewpoint, then [e_{K-1}, gather(e_k,
   current_index[k]), hit, current_offset[k] for k < K-1] in the current view.
 * Early: [x_{K-1}, gather(x_k, current_index[k]), hit, current_offset[k] for k < K-1], the
@@ -37,18 +38,28 @@ joined across steep rows, eight geometry channels per sweep or the pooling group
 ``anchor`` ("segment" / "component", default "cell"): the t = 0 centre offset as a residual
 from the run's or component's mean point. Measured and not kept: detection inside the seed
 spread or worse, forecasts worse (README "Training recipe", session 6).
-``heading_frame`` / ``motion_frame`` ("ray" default, or "sensor"; session 7, off): the box head
+``heading_frame`` / ``motion_frame`` ("ray" default, or "sensor"; session 7): the box head
 predicts yaw (every step) and future motion in the current sensor's axes, turned into the
 ray-relative encoding by ``sensor_to_ray`` (the t = 0 centre offset stays ray-relative; loss and
 decode unchanged). The ray frame makes a heading that is constant in the sensor's axes (traffic
 along the ego's road) a function of the cell's column; in the sensor frame the median yaw
 error of matched boxes fell 0.19 -> 0.04 rad and held-out AP_0.7 rose 2-6x on two larger
-sets, but AP_0.5 on mini_val fell: not kept (README "Training recipe", session 7).
+sets. Session 7 left it off (one seed of four stopped forecasting at batch 2); with batch 4
+and the direct offsets below every seed forecasts, and ``heading_frame = "sensor"`` is in every
+config (``motion_frame`` stays "ray").
+``direct_offsets`` (Incremental Fusion only; session 8, in every config): the fused image h_{K-1}
+is concatenated with [hit, current_offset[k]] of every past sweep k (4 (K-1) channels, the
+displacements Late Fusion gathers), so the backbone sees a moving object's 0.1-0.4 s
+displacement at once, not only through the 0.1 s recurrence. A departure from the paper's
+Incremental Fusion: with it the model fits its own training samples' motion better (median
+per-cell 3 s error 0.47 -> 0.39 of the displacement) and held-out forecasts improved on every
+set and seed (README "Training recipe", session 8); ``direct_offsets = false`` is the paper's.
 Training (rvmodel.loss): L_cls + 0.3 L_reg (the paper's 1 + 1 left the classifier
 under-trained: cell recall 0.2 on cars at p >= 0.5), disentangled corners, alpha_t = 0.3 (``data.crop_jitter_deg`` exists
 but is off: it cost held-out AP on the ablation's scenes). Short runs (train-tiny) keep the
 learning rate constant and evaluate the Polyak average of the weights (``train.ema_decay``)
-instead of the paper's decay, which froze the box regression (README, "Training recipe").
+instead of the paper's decay, which froze the box regression (README, "Training recipe"), at
+batch 4 (session 8: batch 2 forecast and detected less on every held-out set).
 
 Notation: B: batch, K: sweeps, C_in = 7 input channels (6 features + valid; 8 with
 ``input_height``), H x W: range image, D: encoder channels, S: scales.

@@ -27,8 +27,8 @@ from tests.fixtures.cache import make_cache, real_samples
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "pipelines" / "configs" / "train-tiny.toml"
-OVERFIT_STEPS = 400
-MIN_AP_07 = 0.8
+OVERFIT_STEPS = 200
+MIN_AP_07 = 0.9
 MAX_L2_3S_M = 0.5
 
 
@@ -78,6 +78,9 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
     # recipe). The paper's objective as first written (alpha_t = 4, plain KL) reached AP_0.7
     # 0.02 after 600 steps (issue 14). Session 7: 400 steps (was 450) keep AP_0.7 0.84 with
     # the face refinement, L2 at 3 s 0.35 m, in 52 s on one quiet core (the issue: < 60 s).
+    # Session 8's recipe (batch 4, direct offsets, sensor-frame heading): 200 steps (every
+    # step sees all four samples) reach AP_0.7 0.92, AP_0.5 1.00, L2 at 3 s 0.42 m, so the
+    # guard asserts the issue's 0.9.
     assert m["ap"]["0.7"] >= MIN_AP_07, got
     assert m["l2_m"]["3"] is not None, got
     assert m["l2_m"]["3"] <= MAX_L2_3S_M, got
