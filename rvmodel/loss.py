@@ -47,6 +47,7 @@ alpha / beta values, it sets them "using cross-validation"):
 * ``future_from_true_origin`` (training only): the future centres are the predicted motion
   added to the true t = 0 centre instead, so a future step's loss is its motion error alone
   (with the predicted origin the motion head also chases each cell's t = 0 centre error).
+  Off: held out it forecast worse (README "Training recipe", session 8).
 * The model's scale head reads detached features (rvmodel.model), and the future steps'
   motion and scales are parameterised in units of ``motion_scale_m`` per step.
 
