@@ -307,7 +307,8 @@ def sensor_to_ray(box: Tensor, azimuth: Tensor, *, heading: bool, motion: bool) 
         parts[0] = torch.cat((per[:, :1, 0:2], turned), dim=1)
     if heading:
         parts[1] = _rotate_channels(per[:, :, 2:4], -2.0 * azimuth)
-    return torch.cat((box[:, :2], torch.cat(parts, dim=2).reshape(B, 4 * steps, H, W)), dim=1)
+    out = torch.cat((box[:, :2], torch.cat(parts, dim=2).reshape(B, 4 * steps, H, W)), dim=1)
+    return out.to(box.dtype)  # a float32 azimuth would promote a bf16 (autocast) head
 
 
 def _rotate_channels(v: Tensor, angle: Tensor) -> Tensor:

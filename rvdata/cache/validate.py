@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rvdata.cache.codecs import (
     STORED_BY_NAME,
     crc_ok,
@@ -360,8 +362,30 @@ def _check_samples(url: str, storage_options: dict[str, Any] | None, khw: tuple[
                 rep.add(f"sample {ids[i]!r}: cell_instance points past its {len(s['boxes'])} objects")
             derived = derive_sample(split_sample(s))  # stored derived arrays = SPEC section 5
             for key in DERIVED_KEYS:
-                if derived[key].tobytes() != s[key].tobytes():
+                if not _same_derivation(derived[key], s[key]):
                     rep.add(f"sample {ids[i]!r}: stored {key} differs from its derivation (SPEC.md section 5)")
         except RVDataError as e:
             rep.add(str(e))
         rep.count("samples decoded")
+
+
+DERIVATION_MAX_ULP = 4
+
+
+def _same_derivation(derived: np.ndarray, stored: np.ndarray) -> bool:
+    """A stored derived array against this machine's derivation: integers bit for bit; floats
+    within DERIVATION_MAX_ULP units in the last place, because float32 transcendental functions
+    (the current-view azimuth's arctan2) may differ by an ulp or two between CPU families, and a
+    cache written on one is read on another (README Limitations)."""
+    if derived.dtype != stored.dtype or derived.shape != stored.shape:
+        return False
+    if derived.tobytes() == stored.tobytes():
+        return True
+    if derived.dtype.kind != "f":
+        return False
+    a, b = derived.astype(np.float64), stored.astype(np.float64)
+    if not np.array_equal(np.isnan(a), np.isnan(b)):
+        return False
+    ok = ~np.isnan(a)
+    tol = DERIVATION_MAX_ULP * np.spacing(np.maximum(np.abs(derived[ok]), np.abs(stored[ok])))
+    return bool(np.all(np.abs(a[ok] - b[ok]) <= tol))

@@ -61,8 +61,9 @@ def make_row(i: int, scene: str = "scene-a", variant: int = 0) -> dict[str, Any]
     }
 
 
-def assert_same_sample(got: dict[str, Any], want: dict[str, Any], where: str = "") -> None:
-    """Exactly the contract keys, dtypes, shapes and bytes."""
+def assert_same_sample(got: dict[str, Any], want: dict[str, Any], where: str = "", *, max_ulp: int = 0) -> None:
+    """Exactly the contract keys, dtypes, shapes and bytes (``max_ulp`` > 0: float arrays within
+    that many units in the last place, for values derived on another CPU family)."""
     assert set(got) == set(want), where
     for k, w in want.items():
         g = got[k]
@@ -72,5 +73,7 @@ def assert_same_sample(got: dict[str, Any], want: dict[str, Any], where: str = "
         if w.dtype == object:
             assert [type(x) for x in g] == [str] * len(g), (where, k)
             assert list(g) == list(w), (where, k)
+        elif max_ulp and w.dtype.kind == "f":
+            np.testing.assert_array_max_ulp(g, w, maxulp=max_ulp)
         else:
             assert g.tobytes() == w.tobytes(), (where, k)

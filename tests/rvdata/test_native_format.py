@@ -69,7 +69,9 @@ def test_a_1x_or_2x_cache_is_read_as_its_samples(version: str, tmp_path: Path) -
         assert (sensor.native_rows, sensor.native_collisions) == ("elevation", "drop")  # absent = 1.x
     assert len(cache) == len(VECTOR_2_SAMPLES)
     for i, s in enumerate(VECTOR_2_SAMPLES):
-        assert_same_sample(cache[i], s, where=f"{version} sample {i}")
+        # VECTOR_2_SAMPLES are derived on this CPU: float32 arctan2 may differ by an ulp or two
+        # from the CPU family that wrote the vector (README Limitations)
+        assert_same_sample(cache[i], s, where=f"{version} sample {i}", max_ulp=2)
         stored = cache.read_stored(i)
         first = {k: v.copy() for k, v in stored.items()}
         cache.read_stored((i + 1) % len(cache))  # a later read leaves the caller's arrays alone

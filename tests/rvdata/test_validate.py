@@ -92,3 +92,25 @@ def test_stored_derived_array_differing_from_its_derivation_is_reported(tmp_path
     assert validate_cache(url).ok  # structure is fine
     problems = validate_cache(url, deep=True).problems
     assert any("current_offset differs from its derivation" in p for p in problems), problems
+
+
+def test_deep_validation_allows_another_cpus_ulp_in_derived_floats_but_not_a_changed_value() -> None:
+    """A cache written on one CPU family is validated on another: float32 arctan2 may differ
+    there by an ulp or two; a changed value is still a problem."""
+    import numpy as np
+
+    from rvdata.cache.validate import DERIVATION_MAX_ULP, _same_derivation
+
+    derived = np.linspace(-3.1, 3.1, 64, dtype=np.float32).reshape(4, 16)
+    two_ulp = np.nextafter(np.nextafter(derived, np.float32(9)), np.float32(9))
+    assert _same_derivation(derived, two_ulp)
+    far = derived.copy()
+    for _ in range(DERIVATION_MAX_ULP + 1):
+        far[1, 3] = np.nextafter(far[1, 3], np.float32(9))
+    assert not _same_derivation(derived, far)
+    changed = derived.copy()
+    changed[0, 0] += 1e-3
+    assert not _same_derivation(derived, changed)
+    ints = np.arange(6, dtype=np.int32)
+    assert not _same_derivation(ints, ints + np.array([0, 0, 0, 0, 0, 1], dtype=np.int32))
+    assert not _same_derivation(derived, derived.astype(np.float64))

@@ -69,7 +69,7 @@ def test_training_config_serves_online_variants(tiny_cache: Any, tmp_path: Any) 
 
     root = Path(__file__).resolve().parents[2]
     base = TrainConfig.from_toml(root / "pipelines" / "configs" / "train-tiny.toml")
-    n = len(CacheStream(tiny_cache.url, batch_size=2, variants=[0], shuffle=False))
+    n = len(CacheStream(tiny_cache.url, batch_size=base.data.batch_size, variants=[0], shuffle=False))
     last_epoch = {}
     for online in (0, 1):
         cfg = replace(base, data=replace(base.data, split=(), variants=(0,), augment_online=online,

@@ -39,7 +39,7 @@ def cache_url(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 def _cfg(steps: int, every: int, **train_kw: object) -> TrainConfig:
     cfg = TrainConfig.from_toml(TINY)
-    return replace(cfg, data=replace(cfg.data, split=("train",)),
+    return replace(cfg, data=replace(cfg.data, split=("train",), batch_size=2),  # mechanics: batch 2 is cheaper
                    train=replace(cfg.train, steps=steps, checkpoint_every=2, eval_every=every,  # type: ignore[arg-type]
                                  **train_kw))
 

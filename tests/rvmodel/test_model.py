@@ -78,7 +78,8 @@ def test_oldest_sweep_reaches_the_output_only_through_the_gathers(
 
 @pytest.mark.parametrize("fusion", FUSIONS)
 def test_each_fusion_reads_only_its_own_index_maps(tiny: TrainConfig, batch: dict, fusion: str) -> None:
-    model = _model(tiny, fusion).eval()
+    # the paper's fusions: without direct_offsets (which give Incremental the current maps, below)
+    model = _model(replace(tiny, model=replace(tiny.model, direct_offsets=False)), fusion).eval()
     unused = "current_index" if fusion == "incremental" else "warp_index"
     used = "warp_index" if fusion == "incremental" else "current_index"
     ref = model(batch)["box"]

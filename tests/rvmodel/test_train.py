@@ -35,8 +35,9 @@ def cache_url(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 
 def _cfg(steps: int, **data: object) -> TrainConfig:
+    """The tiny recipe at batch 2 (the mechanics tests count batches of 2; the recipe's 4 costs 2x)."""
     cfg = TrainConfig.from_toml(TINY)
-    return replace(cfg, data=replace(cfg.data, **data),  # type: ignore[arg-type]
+    return replace(cfg, data=replace(cfg.data, **{"batch_size": 2, **data}),  # type: ignore[arg-type]
                    train=replace(cfg.train, steps=steps, checkpoint_every=3))
 
 
