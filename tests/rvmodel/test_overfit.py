@@ -80,7 +80,7 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
     # the face refinement, L2 at 3 s 0.35 m, in 52 s on one quiet core (the issue: < 60 s).
     # Session 8's recipe (batch 4, direct offsets, sensor-frame heading): 200 steps (every
     # step sees all four samples) reach AP_0.7 0.92, AP_0.5 1.00, L2 at 3 s 0.42 m, so the
-    # guard asserts the issue's 0.9.
+    # guard asserts the issue's 0.9; 76.6 s on one quiet core of that machine (over the 60 s).
     assert m["ap"]["0.7"] >= MIN_AP_07, got
     assert m["l2_m"]["3"] is not None, got
     assert m["l2_m"]["3"] <= MAX_L2_3S_M, got
