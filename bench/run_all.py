@@ -25,6 +25,7 @@ BENCHES: dict[str, list[str]] = {
     "build": ["-m", "bench.bench_build", "--scenes", "4", "--seconds", "8"],
     "mcap": ["-m", "bench.bench_mcap", "--scenes", "2", "--seconds", "8", "--repeats", "3"],
     "stream": ["bench/bench_stream.py"],
+    "loss": ["-m", "bench.bench_loss"],
     "eval": ["-m", "bench.bench_eval", "--repeats", "3"],
     "gpu_train": ["bench/gpu_train.py", "--smoke"],
 }

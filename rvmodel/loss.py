@@ -106,6 +106,63 @@ def laplace_kl(mu1: Tensor, b1: float, mu2: Tensor, b2: Tensor) -> Tensor:
     return torch.log(b2 / b1) + d / b2 + (b1 / b2) * torch.exp(-d / b1) - 1
 
 
+class _ScaledLaplaceKL(torch.autograd.Function):
+    """``laplace_kl(target, b1, mu, b)`` in one pass, with the mean's gradient times b^p.
+
+    Forward: the KL. Backward: d/d mu = sign(mu - target) (1 - exp(-|mu - target| / b1)) b^(p-1)
+    (the KL's gradient times b^p, b held fixed), d/d b = the KL's own gradient (mu held fixed),
+    summed over the dimensions ``b`` was broadcast along. The target gets no gradient. The same
+    values and gradients as building the two parts with detached copies (``corner_kl``'s
+    definition, ``two_part_laplace_kl``) in one pass on contiguous tensors: the corner loss of
+    every foreground cell x step x corner x axis x group x flip was a third of a CPU training
+    step, and is half as long now (bench/bench_loss.py).
+    """
+
+    @staticmethod
+    def forward(ctx, target: Tensor, mu: Tensor, b: Tensor, b1: float, power: float) -> Tensor:  # type: ignore[override]
+        dtype = torch.promote_types(torch.promote_types(mu.dtype, target.dtype), b.dtype)
+        d = (mu - target).to(dtype)
+        a = d.abs()
+        e = torch.exp(a * (-1.0 / b1))
+        bf = b.to(dtype).expand_as(d).contiguous()  # elementwise work on broadcast operands is several x slower
+        inv = bf.reciprocal()
+        ctx.save_for_backward(d, a, e, bf, inv)
+        ctx.b1, ctx.power, ctx.b_shape = b1, power, b.shape
+        return torch.log(bf * (1.0 / b1)).add_((a + b1 * e).mul_(inv)).sub_(1)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[None, Tensor | None, Tensor | None, None, None]:  # type: ignore[override]
+        d, a, e, bf, inv = ctx.saved_tensors
+        if ctx.needs_input_grad[0]:
+            raise RuntimeError("scaled_laplace_kl: the target takes no gradient")
+        g_mu = g_b = None
+        if ctx.needs_input_grad[1]:
+            g_mu = torch.sign(d).mul_(1 - e).mul_(grad)  # the gradient at b = 1
+            if ctx.power <= 0:
+                g_mu.mul_(inv)
+            elif ctx.power != 1:
+                g_mu.mul_(bf ** (ctx.power - 1))  # b^p / b
+        if ctx.needs_input_grad[2]:
+            g_b = (bf - a - ctx.b1 * e).mul_(inv).mul_(inv).mul_(grad).sum_to_size(ctx.b_shape)
+        return None, g_mu, g_b, None, None
+
+
+def two_part_laplace_kl(target: Tensor, b1: float, mu: Tensor, b: Tensor, power: float) -> Tensor:
+    """The definition ``scaled_laplace_kl`` fuses, built from detached copies: the KL's value;
+    the mean's gradient times b^p at a detached b; b's gradient the plain KL's at a detached mean
+    (the reference for test_loss and bench/bench_loss.py)."""
+    if power <= 0:
+        return laplace_kl(target, b1, mu, b)
+    mean_part = laplace_kl(target, b1, mu, b.detach()) * b.detach() ** power
+    return laplace_kl(target, b1, mu.detach(), b) + (mean_part - mean_part.detach())
+
+
+def scaled_laplace_kl(target: Tensor, b1: float, mu: Tensor, b: Tensor, power: float) -> Tensor:
+    """KL(Laplace(target, b1) || Laplace(mu, b)) whose gradient in ``mu`` is scaled by b^power
+    (``power`` <= 0: the plain KL's gradient). ``b`` broadcasts to ``mu``; no gradient to ``target``."""
+    return _ScaledLaplaceKL.apply(target, mu, b, b1, power)
+
+
 def corner_kl(pred_boxes: Tensor, log_sigma: Tensor, gt_boxes: Tensor, along_rad: Tensor,
               cfg: LossConfig) -> Tensor:
     """Per-axis corner KL, the better of the two corner orders.
@@ -126,13 +183,8 @@ def corner_kl(pred_boxes: Tensor, log_sigma: Tensor, gt_boxes: Tensor, along_rad
     beta = pred.new_tensor([cfg.beta_along, cfg.beta_cross])
     flip = [2, 3, 0, 1]
 
-    def kl_of(gt_c: Tensor) -> Tensor:  # (N, T+1, 2) mean over corners
-        if cfg.scale_weight_power <= 0:
-            return laplace_kl(gt_c, cfg.gt_scale_m, pred, scale).mean(dim=2)  # (N, T+1, 4, 2) -> (N, T+1, 2)
-        s_det = scale.detach()
-        mean_part = laplace_kl(gt_c, cfg.gt_scale_m, pred, s_det) * s_det ** cfg.scale_weight_power
-        sigma_part = laplace_kl(gt_c, cfg.gt_scale_m, pred.detach(), scale)
-        return (sigma_part + (mean_part - mean_part.detach())).mean(dim=2)  # value: the KL
+    def kl_of(gt_c: Tensor) -> Tensor:  # (N, T+1, 4, 2) -> (N, T+1, 2) mean over corners
+        return scaled_laplace_kl(gt_c, cfg.gt_scale_m, pred, scale, cfg.scale_weight_power).mean(dim=2)
 
     kl_same, kl_flip = kl_of(gt), kl_of(gt[..., flip, :])
     use_flip = ((kl_flip * beta).sum(-1) < (kl_same * beta).sum(-1))[..., None]  # (N, T+1, 1)

@@ -10,7 +10,15 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 
 from rvmodel.config import LossConfig
-from rvmodel.loss import corner_kl, focal_loss_sum, laplace_kl, regression_loss_sum, rv_loss
+from rvmodel.loss import (
+    corner_kl,
+    focal_loss_sum,
+    laplace_kl,
+    regression_loss_sum,
+    rv_loss,
+    scaled_laplace_kl,
+    two_part_laplace_kl,
+)
 from rvmodel.targets import CellTargets, encode_cell_boxes
 
 
@@ -23,6 +31,30 @@ def test_laplace_kl_matches_numerical_integral() -> None:
     got = float(laplace_kl(torch.tensor(mu1), b1, torch.tensor(mu2), torch.tensor(b2)))
     assert got == pytest.approx(numeric, rel=1e-4)
     assert float(laplace_kl(torch.tensor(1.0), 0.2, torch.tensor(1.0), torch.tensor(0.2))) == pytest.approx(0.0, abs=1e-7)
+
+
+@pytest.mark.parametrize("power", [0.0, 0.5, 1.0])
+def test_scaled_laplace_kl_is_the_two_part_definition(power: float) -> None:
+    g = torch.Generator().manual_seed(1)
+    target = torch.randn(50, 7, 4, 2, generator=g, dtype=torch.float64) * 3
+    mu0 = target + torch.randn(50, 7, 4, 2, generator=g, dtype=torch.float64) * 3
+    mu0[0, 0, 0, 0] = target[0, 0, 0, 0]  # exactly on the target: both give a zero gradient there
+    b0 = torch.exp(torch.randn(50, 7, 1, 2, generator=g, dtype=torch.float64))  # shared by the 4 corners
+    w = torch.randn(50, 7, 4, 2, generator=g, dtype=torch.float64)  # an arbitrary upstream gradient
+    grads = []
+    for fn in (scaled_laplace_kl, two_part_laplace_kl):
+        mu, b = mu0.clone().requires_grad_(), b0.clone().requires_grad_()
+        value = fn(target, 0.1, mu, b, power)
+        (value * w).sum().backward()
+        grads.append((value.detach(), mu.grad, b.grad))
+    for got, want in zip(grads[0], grads[1], strict=True):
+        torch.testing.assert_close(got, want)
+    assert float(grads[0][1][0, 0, 0, 0]) == 0.0
+    if power == 0.0:  # the plain KL: its true gradient
+        assert torch.autograd.gradcheck(lambda m, s: scaled_laplace_kl(target[:3], 0.1, m, s, 0.0),
+                                        (mu0[:3].clone().requires_grad_(), b0[:3].clone().requires_grad_()))
+    with pytest.raises(RuntimeError, match="target takes no gradient"):
+        scaled_laplace_kl(target.clone().requires_grad_(), 0.1, mu0, b0, power).sum().backward()
 
 
 def test_focal_loss_reduces_to_cross_entropy_and_ignores_empty_cells() -> None:
