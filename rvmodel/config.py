@@ -74,6 +74,17 @@ class ModelConfig:
     # direct current_offset[k] and hit (4 (K-1) channels, as Late fusion gathers them): the
     # displacement over 0.1-0.4 s seen at once, besides the recurrence over 0.1 s steps.
     direct_offsets: bool = False
+    # A linear path from every past sweep's hit and current_offset[k] at the cell (and their
+    # mean over its row segment, with segment_pool) into the box head's future-motion channels,
+    # added to the head's output: a forecast that scales with the measured displacement, also
+    # at speeds the training scenes rarely hold (rvmodel.model).
+    motion_skip: bool = False
+    # The future motion channels start from a constant-velocity forecast: each cell's velocity
+    # measured from every past sweep's current_offset (where the index map hit) over its time
+    # to the current sweep, held for 0.5 t s; cells without a hit take their row segment's
+    # mean; the head learns the residual (rvmodel.model).
+    motion_prior: bool = False
+    motion_prior_max_mps: float = 40.0  # a sweep implying more (per axis) is another surface: ignored
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 
@@ -95,7 +106,8 @@ class ModelConfig:
                   blocks_per_stage=self.blocks_per_stage, groups=self.groups,
                   range_scale_m=self.range_scale_m, intensity_scale=self.intensity_scale,
                   height_scale_m=self.height_scale_m,
-                  offset_scale_m=self.offset_scale_m, motion_scale_m=self.motion_scale_m)
+                  offset_scale_m=self.offset_scale_m, motion_scale_m=self.motion_scale_m,
+                  motion_prior_max_mps=self.motion_prior_max_mps)
         for c in (self.encoder_channels, *self.backbone_channels):
             if c % self.groups:
                 raise ConfigError(f"model: channel width {c} is not a multiple of groups={self.groups}")

@@ -311,6 +311,31 @@ def sensor_to_ray(box: Tensor, azimuth: Tensor, *, heading: bool, motion: bool) 
     return out.to(box.dtype)  # a float32 azimuth would promote a bf16 (autocast) head
 
 
+def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: float) -> Tensor:
+    """Each current cell's BEV velocity (m/s, ray frame: radial, tangential) measured from the
+    past sweeps: -current_offset[k] / (t_current - t_k), averaged over the sweeps whose index
+    map hit the cell. A cell no sweep hit takes the hit-weighted mean of its row segment
+    (``keys``, rvmodel.segments; 0 without). A sweep that implies more than ``max_mps`` along
+    either axis counts as no hit. (B, 2, H, W)."""
+    ts = batch["sweep_timestamps_us"]  # (B, K) microseconds
+    dt = ((ts[:, -1:] - ts[:, :-1]).to(torch.float64) * 1e-6).float().clamp(min=1e-3)  # (B, K-1) s
+    hit = (batch["current_index"] >= 0).float()  # (B, K-1, H, W)
+    off = batch["current_offset"][:, :, :2].float()  # (B, K-1, 2, H, W) metres, ray frame
+    vel = -off / dt[:, :, None, None, None]  # (B, K-1, 2, H, W)
+    # a sweep whose point in the cell implies more than max_mps is another surface (the
+    # background behind an object's edge), not the object's motion: as if no hit
+    hit = hit * (vel.abs().amax(2) <= max_mps).float()
+    n = hit.sum(1)[:, None]  # (B, 1, H, W)
+    v = (vel * hit[:, :, None]).sum(1) / n.clamp(min=1)  # (B, 2, H, W)
+    if keys is not None:  # cells without a hit: the mean over the segment's cells with one
+        any_hit = (n > 0).float()  # (B, 1, H, W)
+        valid = batch["valid"][:, -1]
+        seg = segment_mean(torch.cat((v * any_hit, any_hit), dim=1), keys, valid)  # (B, 3, H, W)
+        fill = seg[:, :2] / seg[:, 2:].clamp(min=1e-6)
+        v = torch.where(any_hit > 0, v, fill * (seg[:, 2:] > 0))
+    return v
+
+
 def _rotate_channels(v: Tensor, angle: Tensor) -> Tensor:
     """rvmodel.targets.rotate on channel pairs: v (B, S, 2, H, W), angle (B, H, W)."""
     return rotate(v.movedim(2, -1), angle[:, None]).movedim(-1, 2)
@@ -334,6 +359,15 @@ class RVFuseNet(nn.Module):
         self.pool_block = ResBlock(2 * c0, c0, cfg.groups) if cfg.segment_pool else None
         self.cls_head = nn.Conv2d(c0, cfg.num_classes + 1, 1)
         self.box_head = nn.Conv2d(c0, encoding_channels(cfg.future_steps), 1)
+        # motion_skip: hits and offsets into current (and their row-segment means) -> the future
+        # motion channels (2 + 4t + {0, 1}, t >= 1) of the box head, linearly (zero at start)
+        self.motion_skip = None
+        if cfg.motion_skip:
+            n_in = 4 * (cfg.num_sweeps - 1) * (2 if cfg.segment_pool else 1)
+            self.motion_skip = nn.Conv2d(n_in, 2 * cfg.future_steps, 1, bias=False)
+            nn.init.zeros_(self.motion_skip.weight)
+        motion_idx = [2 + 4 * t + a for t in range(1, steps) for a in (0, 1)]
+        self.register_buffer("motion_idx", torch.tensor(motion_idx), persistent=False)
         self.sigma_head = nn.Conv2d(c0, 2 * steps, 1)
         # The box head learns motion in units of motion_scale_m per 0.5 s step: future
         # displacement channels (2 + 4t + {0, 1}, t >= 1) are the head's output times
@@ -401,7 +435,14 @@ class RVFuseNet(nn.Module):
             pool_keys = comp if cfg.component_pool and comp is not None else keys
             assert pool_keys is not None
             y = self.pool_block(torch.cat((y, segment_mean(y, pool_keys, v)), dim=1))
-        box = self.box_head(y) * self.box_scale.to(y.dtype)  # (B, E, H, W)
+        box = self.box_head(y)  # (B, E, H, W) in head units
+        if self.motion_skip is not None:  # (B, 4 (K-1), H, W): per past sweep hit, offset
+            o = torch.cat([t for k in range(cfg.num_sweeps - 1) for t in
+                           ((batch["current_index"][:, k] >= 0)[:, None].to(x.dtype), scaled["current_offset"][:, k])], dim=1)
+            if keys is not None and self.pool_block is not None:
+                o = torch.cat((o, segment_mean(o, keys, v)), dim=1)
+            box = box.index_add(1, self.motion_idx, self.motion_skip(o).to(box.dtype))
+        box = box * self.box_scale.to(y.dtype)  # (B, E, H, W)
         if keys is not None and cfg.anchor != "cell":  # the head's centre offset is a residual
             group = comp if comp is not None and cfg.anchor == "component" else keys
             anchor = mean_offset(f, v, group)  # (B, 2, H, W) to the group's mean point, ray frame
@@ -409,6 +450,12 @@ class RVFuseNet(nn.Module):
         if cfg.heading_frame == "sensor" or cfg.motion_frame == "sensor":
             box = sensor_to_ray(box, f[:, AZIMUTH], heading=cfg.heading_frame == "sensor",
                                 motion=cfg.motion_frame == "sensor")
+        if cfg.motion_prior:  # the head's motion is the residual of a constant-velocity forecast
+            vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps)  # (B, 2, H, W) ray frame
+            T = cfg.future_steps
+            hold = 0.5 * torch.arange(1, T + 1, device=vel.device, dtype=vel.dtype)  # (T,) s
+            prior = vel[:, None] * hold[None, :, None, None, None]  # (B, T, 2, H, W) metres
+            box = box.index_add(1, self.motion_idx, prior.flatten(1, 2).to(box.dtype))
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)
             "box": box,  # (B, E, H, W)

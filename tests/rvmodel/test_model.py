@@ -13,7 +13,8 @@ from rvdata.errors import ConfigError
 from rvmodel.config import FUSIONS, TrainConfig
 from rvmodel.data import collate
 from rvmodel.loss import rv_loss
-from rvmodel.model import RVFuseNet, gather_cells, sensor_to_ray
+from rvmodel.model import RVFuseNet, gather_cells, measured_velocity, sensor_to_ray
+from rvmodel.segments import row_segments
 from rvmodel.targets import build_targets, decode_cell_boxes
 from tests.rvmodel.samples import make_sample
 
@@ -98,6 +99,76 @@ def test_direct_offsets_give_incremental_fusion_the_current_offsets(tiny: TrainC
     assert not torch.allclose(model(moved)["box"], ref)  # read now (without: test above)
     plain = {**batch, "current_index": torch.full_like(batch["current_index"], -1)}
     assert not torch.allclose(model(plain)["box"], ref)  # the hit channels too
+
+
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_motion_skip_adds_a_forecast_linear_in_the_offsets(tiny: TrainConfig, batch: dict, fusion: str) -> None:
+    cfg = replace(tiny.model, motion_skip=True, heading_frame="ray", motion_frame="ray")
+    torch.manual_seed(0)
+    with_skip = RVFuseNet(cfg).eval()
+    torch.manual_seed(0)
+    without = RVFuseNet(replace(cfg, motion_skip=False)).eval()
+    without.load_state_dict(with_skip.state_dict(), strict=False)
+    with torch.no_grad():  # zero at start: the model without the path
+        torch.testing.assert_close(with_skip(batch)["box"], without(batch)["box"])
+        w = with_skip.motion_skip.weight  # (2T, 4 (K-1) x 2, 1, 1)
+        w.normal_()
+    assert w.shape[:2] == (2 * cfg.future_steps, 4 * (cfg.num_sweeps - 1) * 2)
+    moved = {**batch, "current_offset": batch["current_offset"] * 3.0}
+    with torch.no_grad():
+        outs = [with_skip(b)["box"] - without(b)["box"] for b in (batch, moved)]
+    motion = [2 + 4 * t + a for t in range(1, cfg.future_steps + 1) for a in (0, 1)]
+    rest = [c for c in range(outs[0].shape[1]) if c not in motion]
+    assert float(outs[0][:, rest].abs().max()) == 0.0  # only the future motion channels
+    # the hit part is unchanged: the difference of the two is linear in the offsets (x 3 - x 1)
+    hit_only = {**batch, "current_offset": torch.zeros_like(batch["current_offset"])}
+    with torch.no_grad():
+        base = with_skip(hit_only)["box"] - without(hit_only)["box"]
+    torch.testing.assert_close((outs[1] - base)[:, motion], 3.0 * (outs[0] - base)[:, motion], rtol=1e-4, atol=1e-4)
+    assert float((outs[0] - base)[:, motion].abs().max()) > 0  # the offsets are read
+
+
+def test_measured_velocity_from_the_offsets_into_current() -> None:
+    """One row of 4 cells, K = 3 sweeps 0.2 s and 0.1 s before the current one: cells 0-2
+    form one segment, cell 3 another; cell 1 has no hit, cell 2 an implausible sweep."""
+    v_true = torch.tensor([3.0, -1.5])  # m/s, ray frame (radial, tangential)
+    dt = torch.tensor([0.2, 0.1])
+    ts = torch.tensor([[0, 100_000, 200_000]], dtype=torch.int64)
+    off = torch.zeros(1, 2, 3, 1, 4)
+    off[0, :, :2] = (-v_true[None, :] * dt[:, None])[..., None, None]  # every sweep, every cell
+    index = torch.zeros(1, 2, 1, 4, dtype=torch.int64)
+    index[0, :, 0, 1] = -1  # cell 1: no sweep hit
+    off[0, 0, 0, 0, 2] = 30.0  # cell 2, oldest sweep: 150 m/s implied (a background point)
+    index[0, :, 0, 3] = -1  # cell 3: alone in its segment, no hit
+    batch = {"sweep_timestamps_us": ts, "current_index": index, "current_offset": off,
+             "valid": torch.ones(1, 3, 1, 4, dtype=torch.bool)}
+    keys = torch.tensor([[[0, 0, 0, 3]]])
+    v = measured_velocity(batch, keys, max_mps=40.0)  # (1, 2, 1, 4)
+    for cell in (0, 1, 2):  # measured; cell 1 from its segment; cell 2 from its plausible sweep
+        torch.testing.assert_close(v[0, :, 0, cell], v_true)
+    assert v[0, :, 0, 3].abs().max() == 0.0  # nothing measured, nothing in its segment
+    plain = measured_velocity(batch, None, max_mps=40.0)
+    assert plain[0, :, 0, 1].abs().max() == 0.0  # without segments a cell without hits stands still
+    torch.testing.assert_close(plain[0, :, 0, 0], v_true)
+
+
+def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig, batch: dict) -> None:
+    cfg = replace(tiny.model, motion_prior=True)
+    torch.manual_seed(0)
+    model = RVFuseNet(cfg).eval()
+    torch.manual_seed(0)
+    plain = RVFuseNet(replace(cfg, motion_prior=False)).eval()
+    plain.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        diff = model(batch)["box"] - plain(batch)["box"]
+    keys = row_segments(batch["features"][:, -1], batch["valid"][:, -1])
+    vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps)
+    for t in range(1, cfg.future_steps + 1):  # c_t - c_0 gains v * 0.5 t s, ray frame
+        torch.testing.assert_close(diff[:, 2 + 4 * t: 4 + 4 * t], vel * 0.5 * t, rtol=1e-5, atol=1e-5)
+    motion = {2 + 4 * t + a for t in range(1, cfg.future_steps + 1) for a in (0, 1)}
+    others = [c for c in range(diff.shape[1]) if c not in motion]
+    assert float(diff[:, others].abs().max()) == 0.0
+    assert float(vel.abs().max()) > 0.0
 
 
 def test_width_must_fit_the_scales(tiny: TrainConfig, batch: dict) -> None:
