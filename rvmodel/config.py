@@ -85,6 +85,7 @@ class ModelConfig:
     # mean; the head learns the residual (rvmodel.model).
     motion_prior: bool = False
     motion_prior_max_mps: float = 40.0  # a sweep implying more (per axis) is another surface: ignored
+    motion_prior_agree_mps: float = 0.0  # > 0: a sweep further than this from the sweeps' median: ignored
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 

@@ -311,12 +311,14 @@ def sensor_to_ray(box: Tensor, azimuth: Tensor, *, heading: bool, motion: bool) 
     return out.to(box.dtype)  # a float32 azimuth would promote a bf16 (autocast) head
 
 
-def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: float) -> Tensor:
+def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: float,
+                      agree_mps: float = 0.0) -> Tensor:
     """Each current cell's BEV velocity (m/s, ray frame: radial, tangential) measured from the
     past sweeps: -current_offset[k] / (t_current - t_k), averaged over the sweeps whose index
     map hit the cell. A cell no sweep hit takes the hit-weighted mean of its row segment
     (``keys``, rvmodel.segments; 0 without). A sweep that implies more than ``max_mps`` along
-    either axis counts as no hit. (B, 2, H, W)."""
+    either axis counts as no hit, and with ``agree_mps`` > 0 one that differs from the median of
+    the cell's sweeps by more than that (a sweep whose point is another surface). (B, 2, H, W)."""
     ts = batch["sweep_timestamps_us"]  # (B, K) microseconds
     dt = ((ts[:, -1:] - ts[:, :-1]).to(torch.float64) * 1e-6).float().clamp(min=1e-3)  # (B, K-1) s
     hit = (batch["current_index"] >= 0).float()  # (B, K-1, H, W)
@@ -325,6 +327,9 @@ def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: fl
     # a sweep whose point in the cell implies more than max_mps is another surface (the
     # background behind an object's edge), not the object's motion: as if no hit
     hit = hit * (vel.abs().amax(2) <= max_mps).float()
+    if agree_mps > 0:  # and one whose velocity disagrees with the sweeps' median
+        med = torch.where(hit[:, :, None] > 0, vel, torch.nan).nanmedian(dim=1).values  # (B, 2, H, W)
+        hit = hit * ((vel - med[:, None]).abs().amax(2) <= agree_mps).float()
     n = hit.sum(1)[:, None]  # (B, 1, H, W)
     v = (vel * hit[:, :, None]).sum(1) / n.clamp(min=1)  # (B, 2, H, W)
     if keys is not None:  # cells without a hit: the mean over the segment's cells with one
@@ -451,7 +456,7 @@ class RVFuseNet(nn.Module):
             box = sensor_to_ray(box, f[:, AZIMUTH], heading=cfg.heading_frame == "sensor",
                                 motion=cfg.motion_frame == "sensor")
         if cfg.motion_prior:  # the head's motion is the residual of a constant-velocity forecast
-            vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps)  # (B, 2, H, W) ray frame
+            vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps, cfg.motion_prior_agree_mps)  # (B, 2, H, W)
             T = cfg.future_steps
             hold = 0.5 * torch.arange(1, T + 1, device=vel.device, dtype=vel.dtype)  # (T,) s
             prior = vel[:, None] * hold[None, :, None, None, None]  # (B, T, 2, H, W) metres

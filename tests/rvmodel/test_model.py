@@ -129,27 +129,32 @@ def test_motion_skip_adds_a_forecast_linear_in_the_offsets(tiny: TrainConfig, ba
 
 
 def test_measured_velocity_from_the_offsets_into_current() -> None:
-    """One row of 4 cells, K = 3 sweeps 0.2 s and 0.1 s before the current one: cells 0-2
-    form one segment, cell 3 another; cell 1 has no hit, cell 2 an implausible sweep."""
+    """One row of 4 cells, K = 4 sweeps 0.3, 0.2 and 0.1 s before the current one: cells 0-2
+    form one segment, cell 3 another; cell 1 has no hit, cell 2 an implausible sweep, cell 0 a
+    sweep that disagrees with the other two."""
     v_true = torch.tensor([3.0, -1.5])  # m/s, ray frame (radial, tangential)
-    dt = torch.tensor([0.2, 0.1])
-    ts = torch.tensor([[0, 100_000, 200_000]], dtype=torch.int64)
-    off = torch.zeros(1, 2, 3, 1, 4)
+    dt = torch.tensor([0.3, 0.2, 0.1])
+    ts = torch.tensor([[0, 100_000, 200_000, 300_000]], dtype=torch.int64)
+    off = torch.zeros(1, 3, 3, 1, 4)
     off[0, :, :2] = (-v_true[None, :] * dt[:, None])[..., None, None]  # every sweep, every cell
-    index = torch.zeros(1, 2, 1, 4, dtype=torch.int64)
+    index = torch.zeros(1, 3, 1, 4, dtype=torch.int64)
     index[0, :, 0, 1] = -1  # cell 1: no sweep hit
-    off[0, 0, 0, 0, 2] = 30.0  # cell 2, oldest sweep: 150 m/s implied (a background point)
+    off[0, 0, 0, 0, 2] = 30.0  # cell 2, oldest sweep: 100 m/s implied (a background point)
     index[0, :, 0, 3] = -1  # cell 3: alone in its segment, no hit
     batch = {"sweep_timestamps_us": ts, "current_index": index, "current_offset": off,
-             "valid": torch.ones(1, 3, 1, 4, dtype=torch.bool)}
+             "valid": torch.ones(1, 4, 1, 4, dtype=torch.bool)}
     keys = torch.tensor([[[0, 0, 0, 3]]])
     v = measured_velocity(batch, keys, max_mps=40.0)  # (1, 2, 1, 4)
-    for cell in (0, 1, 2):  # measured; cell 1 from its segment; cell 2 from its plausible sweep
+    for cell in (0, 1, 2):  # measured; cell 1 from its segment; cell 2 from its plausible sweeps
         torch.testing.assert_close(v[0, :, 0, cell], v_true)
     assert v[0, :, 0, 3].abs().max() == 0.0  # nothing measured, nothing in its segment
     plain = measured_velocity(batch, None, max_mps=40.0)
     assert plain[0, :, 0, 1].abs().max() == 0.0  # without segments a cell without hits stands still
     torch.testing.assert_close(plain[0, :, 0, 0], v_true)
+    off[0, 1, 0, 0, 0] -= 2.0  # cell 0, middle sweep: 10 m/s more, under the 40 m/s limit
+    mean_of_all = v_true + torch.tensor([10.0 / 3, 0.0])
+    torch.testing.assert_close(measured_velocity(batch, None, max_mps=40.0)[0, :, 0, 0], mean_of_all)
+    torch.testing.assert_close(measured_velocity(batch, None, max_mps=40.0, agree_mps=4.0)[0, :, 0, 0], v_true)
 
 
 def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig, batch: dict) -> None:
