@@ -287,7 +287,7 @@ Held-out samples: {facts_eval}
 Training (each run): {tc.train.steps} steps x batch {tc.data.batch_size}, crop {tc.data.crop_width} of {width} columns
 centred on sensor azimuth {tc.data.crop_center_deg:g} deg (90 = ahead; train and eval), encoder {tc.model.encoder_channels} ch, backbone {list(tc.model.backbone_channels)},
 K = {tc.model.num_sweeps} sweeps. Training wall time, summed over the runs: {train_min:.1f} min; this
-script run (with --report-only: evaluation and report only): {wall_s / 60:.1f} min.
+script run (training, evaluation and report; with --report-only the last two only): {wall_s / 60:.1f} min.
 
 ## Table II (mean ± spread over seeds; spread = half the range)
 
