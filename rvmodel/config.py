@@ -86,6 +86,8 @@ class ModelConfig:
     motion_prior: bool = False
     motion_prior_max_mps: float = 40.0  # a sweep implying more (per axis) is another surface: ignored
     motion_prior_agree_mps: float = 0.0  # > 0: a sweep further than this from the sweeps' median: ignored
+    motion_prior_gate: bool = False  # the prior of step t is scaled by a learned sigmoid gate per cell
+    motion_prior_pool: bool = False  # every cell's measured velocity is its row segment's mean
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 

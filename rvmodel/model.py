@@ -54,6 +54,23 @@ displacement at once, not only through the 0.1 s recurrence. A departure from th
 Incremental Fusion: with it the model fits its own training samples' motion better (median
 per-cell 3 s error 0.47 -> 0.39 of the displacement) and held-out forecasts improved on every
 set and seed (README "Training recipe", session 8); ``direct_offsets = false`` is the paper's.
+``motion_prior`` (session 9; with ``motion_prior_pool``, in every config): the future motion
+channels are the head's output *plus* a constant-velocity forecast, v * 0.5 t s at step t, with
+v the velocity measured from the offsets into the current view, -current_offset[k] /
+(t_current - t_k) over the sweeps whose index map hit, averaged over every hit of the cell's
+row segment (``measured_velocity``; a sweep implying more than ``motion_prior_max_mps`` = 40 m/s
+is another surface and is ignored). Measured and not kept: per-cell velocities (a cell
+without a hit taking its segment's), a learned per-step gate sigmoid(g(y)) on the prior
+(``motion_prior_gate``), dropping sweeps that disagree with the cell's median
+(``motion_prior_agree_mps``). The offsets are in each cell's ray frame,
+as the motion channels, so a radial mover's measured velocity is exact (on data seed 0's
+mini_val trucks the measured radial offset is 1.01 of the true motion, median error 0.06 m);
+the offsets cannot see motion across the ray beyond a cell's width (the index map pairs cells
+of one direction), so lateral motion stays the network's to learn. Without it the model
+under-predicted the held-out trucks' speed with the offsets in its input (every cell with
+both hits: median 0.67 of the true 3 s displacement, 0.93 on the training scenes), and a
+linear path from the same offsets into the motion channels (``motion_skip``, off) did not
+change that (0.66). A departure from the paper, whose head learns the whole trajectory.
 Training (rvmodel.loss): L_cls + 0.3 L_reg (the paper's 1 + 1 left the classifier
 under-trained: cell recall 0.2 on cars at p >= 0.5), disentangled corners, alpha_t = 0.3 (``data.crop_jitter_deg`` exists
 but is off: it cost held-out AP on the ablation's scenes). Short runs (train-tiny) keep the
@@ -312,13 +329,14 @@ def sensor_to_ray(box: Tensor, azimuth: Tensor, *, heading: bool, motion: bool) 
 
 
 def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: float,
-                      agree_mps: float = 0.0) -> Tensor:
+                      agree_mps: float = 0.0, pool: bool = False) -> Tensor:
     """Each current cell's BEV velocity (m/s, ray frame: radial, tangential) measured from the
     past sweeps: -current_offset[k] / (t_current - t_k), averaged over the sweeps whose index
     map hit the cell. A cell no sweep hit takes the hit-weighted mean of its row segment
     (``keys``, rvmodel.segments; 0 without). A sweep that implies more than ``max_mps`` along
     either axis counts as no hit, and with ``agree_mps`` > 0 one that differs from the median of
-    the cell's sweeps by more than that (a sweep whose point is another surface). (B, 2, H, W)."""
+    the cell's sweeps by more than that (a sweep whose point is another surface). With ``pool``
+    every cell takes its segment's mean over all the segment's hits. (B, 2, H, W)."""
     ts = batch["sweep_timestamps_us"]  # (B, K) microseconds
     dt = ((ts[:, -1:] - ts[:, :-1]).to(torch.float64) * 1e-6).float().clamp(min=1e-3)  # (B, K-1) s
     hit = (batch["current_index"] >= 0).float()  # (B, K-1, H, W)
@@ -331,7 +349,11 @@ def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: fl
         med = torch.where(hit[:, :, None] > 0, vel, torch.nan).nanmedian(dim=1).values  # (B, 2, H, W)
         hit = hit * ((vel - med[:, None]).abs().amax(2) <= agree_mps).float()
     n = hit.sum(1)[:, None]  # (B, 1, H, W)
-    v = (vel * hit[:, :, None]).sum(1) / n.clamp(min=1)  # (B, 2, H, W)
+    total = (vel * hit[:, :, None]).sum(1)  # (B, 2, H, W)
+    if pool and keys is not None:  # every cell: the mean over all hits of its row segment
+        seg = segment_mean(torch.cat((total, n), dim=1), keys, batch["valid"][:, -1])  # (B, 3, H, W)
+        return seg[:, :2] / seg[:, 2:].clamp(min=1e-6) * (seg[:, 2:] > 0)
+    v = total / n.clamp(min=1)  # (B, 2, H, W)
     if keys is not None:  # cells without a hit: the mean over the segment's cells with one
         any_hit = (n > 0).float()  # (B, 1, H, W)
         valid = batch["valid"][:, -1]
@@ -371,6 +393,11 @@ class RVFuseNet(nn.Module):
             n_in = 4 * (cfg.num_sweeps - 1) * (2 if cfg.segment_pool else 1)
             self.motion_skip = nn.Conv2d(n_in, 2 * cfg.future_steps, 1, bias=False)
             nn.init.zeros_(self.motion_skip.weight)
+        self.prior_gate = None
+        if cfg.motion_prior and cfg.motion_prior_gate:  # starts open: sigmoid(3) = 0.95
+            self.prior_gate = nn.Conv2d(c0, cfg.future_steps, 1)
+            nn.init.zeros_(self.prior_gate.weight)
+            nn.init.constant_(self.prior_gate.bias, 3.0)
         motion_idx = [2 + 4 * t + a for t in range(1, steps) for a in (0, 1)]
         self.register_buffer("motion_idx", torch.tensor(motion_idx), persistent=False)
         self.sigma_head = nn.Conv2d(c0, 2 * steps, 1)
@@ -456,10 +483,13 @@ class RVFuseNet(nn.Module):
             box = sensor_to_ray(box, f[:, AZIMUTH], heading=cfg.heading_frame == "sensor",
                                 motion=cfg.motion_frame == "sensor")
         if cfg.motion_prior:  # the head's motion is the residual of a constant-velocity forecast
-            vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps, cfg.motion_prior_agree_mps)  # (B, 2, H, W)
+            vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps, cfg.motion_prior_agree_mps,
+                                   pool=cfg.motion_prior_pool)  # (B, 2, H, W)
             T = cfg.future_steps
             hold = 0.5 * torch.arange(1, T + 1, device=vel.device, dtype=vel.dtype)  # (T,) s
             prior = vel[:, None] * hold[None, :, None, None, None]  # (B, T, 2, H, W) metres
+            if self.prior_gate is not None:  # the network may close it where the measure is wrong
+                prior = prior * torch.sigmoid(self.prior_gate(y).float())[:, :, None]
             box = box.index_add(1, self.motion_idx, prior.flatten(1, 2).to(box.dtype))
         return {
             "cls_logits": self.cls_head(y),  # (B, C+1, H, W)

@@ -157,19 +157,21 @@ def test_measured_velocity_from_the_offsets_into_current() -> None:
     torch.testing.assert_close(measured_velocity(batch, None, max_mps=40.0, agree_mps=4.0)[0, :, 0, 0], v_true)
 
 
-def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig, batch: dict) -> None:
-    cfg = replace(tiny.model, motion_prior=True)
+@pytest.mark.parametrize("gate", [False, True])
+def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig, batch: dict, gate: bool) -> None:
+    cfg = replace(tiny.model, motion_prior=True, motion_prior_gate=gate)
     torch.manual_seed(0)
     model = RVFuseNet(cfg).eval()
     torch.manual_seed(0)
     plain = RVFuseNet(replace(cfg, motion_prior=False)).eval()
-    plain.load_state_dict(model.state_dict())
+    plain.load_state_dict(model.state_dict(), strict=False)  # all but the gate
     with torch.no_grad():
         diff = model(batch)["box"] - plain(batch)["box"]
     keys = row_segments(batch["features"][:, -1], batch["valid"][:, -1])
     vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps)
+    opening = torch.sigmoid(torch.tensor(3.0)) if gate else torch.tensor(1.0)  # the gate starts open
     for t in range(1, cfg.future_steps + 1):  # c_t - c_0 gains v * 0.5 t s, ray frame
-        torch.testing.assert_close(diff[:, 2 + 4 * t: 4 + 4 * t], vel * 0.5 * t, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(diff[:, 2 + 4 * t: 4 + 4 * t], vel * 0.5 * t * opening, rtol=1e-5, atol=1e-5)
     motion = {2 + 4 * t + a for t in range(1, cfg.future_steps + 1) for a in (0, 1)}
     others = [c for c in range(diff.shape[1]) if c not in motion]
     assert float(diff[:, others].abs().max()) == 0.0

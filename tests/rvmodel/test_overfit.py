@@ -69,6 +69,7 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
     m = evaluate(url, tmp_path / "run", tmp_path / "eval", splits=("mini_train", "mini_val"),
                  num_pictures=0).metrics["mean"]
     got = {"ap": m["ap"], "l2_m": m["l2_m"], "zero_motion_m": m["l2_zero_motion_m"]}
+    print("memorised:", got)  # in the log of every run (pytest -s or -rP), not only on failure
     # The issue asks AP_0.7 >= 0.9 and L2 at 3 s <= 0.5 m. Session 5's recipe (row-segment
     # context, regression_weight 0.3, decode min_cells 2 and score_scale_m 1) measured AP_0.7
     # 0.84 = AP_0.5, L2 0.28 m (100 s CPU on a loaded machine): 16 of the 19 objects, every one
