@@ -79,8 +79,8 @@ def test_oldest_sweep_reaches_the_output_only_through_the_gathers(
 
 @pytest.mark.parametrize("fusion", FUSIONS)
 def test_each_fusion_reads_only_its_own_index_maps(tiny: TrainConfig, batch: dict, fusion: str) -> None:
-    # the paper's fusions: without direct_offsets (which give Incremental the current maps, below)
-    model = _model(replace(tiny, model=replace(tiny.model, direct_offsets=False)), fusion).eval()
+    # the paper's fusions: without direct_offsets and the motion prior (which read the current maps)
+    model = _model(replace(tiny, model=replace(tiny.model, direct_offsets=False, motion_prior=False)), fusion).eval()
     unused = "current_index" if fusion == "incremental" else "warp_index"
     used = "warp_index" if fusion == "incremental" else "current_index"
     ref = model(batch)["box"]
@@ -168,7 +168,7 @@ def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig
     with torch.no_grad():
         diff = model(batch)["box"] - plain(batch)["box"]
     keys = row_segments(batch["features"][:, -1], batch["valid"][:, -1])
-    vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps)
+    vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps, cfg.motion_prior_agree_mps, pool=cfg.motion_prior_pool)
     opening = torch.sigmoid(torch.tensor(3.0)) if gate else torch.tensor(1.0)  # the gate starts open
     for t in range(1, cfg.future_steps + 1):  # c_t - c_0 gains v * 0.5 t s, ray frame
         torch.testing.assert_close(diff[:, 2 + 4 * t: 4 + 4 * t], vel * 0.5 * t * opening, rtol=1e-5, atol=1e-5)
