@@ -395,9 +395,11 @@ class RVFuseNet(nn.Module):
             nn.init.zeros_(self.motion_skip.weight)
         self.prior_gate = None
         if cfg.motion_prior and cfg.motion_prior_gate:  # starts open: sigmoid(3) = 0.95
-            self.prior_gate = nn.Conv2d(c0, cfg.future_steps, 1)
-            nn.init.zeros_(self.prior_gate.weight)
-            nn.init.constant_(self.prior_gate.bias, 3.0)
+            gate = nn.Conv2d(c0, cfg.future_steps, 1)
+            nn.init.zeros_(gate.weight)
+            assert gate.bias is not None
+            nn.init.constant_(gate.bias, 3.0)
+            self.prior_gate = gate
         motion_idx = [2 + 4 * t + a for t in range(1, steps) for a in (0, 1)]
         self.register_buffer("motion_idx", torch.tensor(motion_idx), persistent=False)
         self.sigma_head = nn.Conv2d(c0, 2 * steps, 1)
