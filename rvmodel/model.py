@@ -142,6 +142,15 @@ def normalise_inputs(features: Tensor, valid: Tensor, cfg: ModelConfig) -> Tenso
     return torch.cat(parts, dim=2)  # (B, K, C_in, H, W)
 
 
+def offset_channels(batch: dict[str, Tensor], dtype: torch.dtype) -> Tensor:
+    """Per past sweep k < K-1: its hit in the current view, then its (normalised) offset into
+    current: (B, 4 (K-1), H, W), the direct offsets' and motion_skip's input."""
+    K1 = batch["current_index"].shape[1]
+    return torch.cat([t for k in range(K1) for t in
+                      ((batch["current_index"][:, k] >= 0)[:, None].to(dtype), batch["current_offset"][:, k].to(dtype))],
+                     dim=1)
+
+
 def gather_cells(source: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
     """Move a feature image into another viewpoint with a flat index map.
 
@@ -222,10 +231,7 @@ class IncrementalFusion(nn.Module):
             h = self.encoder(torch.cat((x[:, k], h, hit, off), dim=1))  # (B, D, H, W)
         if not self.direct:
             return h
-        parts = [h]
-        for k in range(K - 1):  # (B, 4, H, W) per past sweep: hit, then the offset into current
-            parts += [(batch["current_index"][:, k] >= 0)[:, None].to(h.dtype), batch["current_offset"][:, k]]
-        return torch.cat(parts, dim=1)  # (B, D + 4 (K-1), H, W)
+        return torch.cat((h, offset_channels(batch, h.dtype)), dim=1)  # (B, D + 4 (K-1), H, W)
 
 
 class LateFusion(nn.Module):
@@ -471,8 +477,7 @@ class RVFuseNet(nn.Module):
             y = self.pool_block(torch.cat((y, segment_mean(y, pool_keys, v)), dim=1))
         box = self.box_head(y)  # (B, E, H, W) in head units
         if self.motion_skip is not None:  # (B, 4 (K-1), H, W): per past sweep hit, offset
-            o = torch.cat([t for k in range(cfg.num_sweeps - 1) for t in
-                           ((batch["current_index"][:, k] >= 0)[:, None].to(x.dtype), scaled["current_offset"][:, k])], dim=1)
+            o = offset_channels(scaled, x.dtype)
             if keys is not None and self.pool_block is not None:
                 o = torch.cat((o, segment_mean(o, keys, v)), dim=1)
             box = box.index_add(1, self.motion_idx, self.motion_skip(o).to(box.dtype))
