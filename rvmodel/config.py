@@ -21,6 +21,8 @@ Anchor = Literal["cell", "segment", "component"]
 ANCHORS: tuple[str, ...] = get_args(Anchor)
 Frame = Literal["ray", "sensor"]
 FRAMES: tuple[str, ...] = get_args(Frame)
+PriorEstimator = Literal["mean", "median", "track"]
+PRIOR_ESTIMATORS: tuple[str, ...] = get_args(PriorEstimator)
 
 
 def _positive(where: str, **values: float) -> None:
@@ -88,6 +90,10 @@ class ModelConfig:
     motion_prior_agree_mps: float = 0.0  # > 0: a sweep further than this from the sweeps' median: ignored
     motion_prior_gate: bool = False  # the prior of step t is scaled by a learned sigmoid gate per cell
     motion_prior_pool: bool = False  # every cell's measured velocity is its row segment's mean
+    # "mean" (with motion_prior_pool: the segment's mean), "median" (the segment's median per
+    # axis), "track" (radial: the median; tangential: the segment's centroid tracked through
+    # the index maps): rvmodel.model.measured_velocity
+    motion_prior_estimator: PriorEstimator = "mean"
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 
@@ -98,6 +104,9 @@ class ModelConfig:
         for name in ("heading_frame", "motion_frame"):
             if getattr(self, name) not in FRAMES:
                 raise ConfigError(f"model.{name}: expected one of {FRAMES}, got {getattr(self, name)!r}")
+        if self.motion_prior_estimator not in PRIOR_ESTIMATORS:
+            raise ConfigError(f"model.motion_prior_estimator: expected one of {PRIOR_ESTIMATORS}, "
+                              f"got {self.motion_prior_estimator!r}")
         if self.fusion not in FUSIONS:
             raise ConfigError(f"model.fusion: expected one of {FUSIONS}, got {self.fusion!r}")
         if self.num_sweeps < 2:

@@ -91,15 +91,17 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from rvdata.errors import ConfigError
-from rvmodel.config import ModelConfig
+from rvmodel.config import PRIOR_ESTIMATORS, ModelConfig
 from rvmodel.segments import (
     COMPONENT_CHANNELS,
     GEOMETRY_CHANNELS,
     component_geometry,
     mean_offset,
     row_segments,
+    segment_centroids,
     segment_geometry,
     segment_mean,
+    segment_median,
     surface_components,
 )
 from rvmodel.targets import AZIMUTH, encoding_channels, rotate
@@ -335,14 +337,24 @@ def sensor_to_ray(box: Tensor, azimuth: Tensor, *, heading: bool, motion: bool) 
 
 
 def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: float,
-                      agree_mps: float = 0.0, pool: bool = False) -> Tensor:
+                      agree_mps: float = 0.0, pool: bool = False, estimator: str = "mean") -> Tensor:
     """Each current cell's BEV velocity (m/s, ray frame: radial, tangential) measured from the
     past sweeps: -current_offset[k] / (t_current - t_k), averaged over the sweeps whose index
     map hit the cell. A cell no sweep hit takes the hit-weighted mean of its row segment
     (``keys``, rvmodel.segments; 0 without). A sweep that implies more than ``max_mps`` along
     either axis counts as no hit, and with ``agree_mps`` > 0 one that differs from the median of
     the cell's sweeps by more than that (a sweep whose point is another surface). With ``pool``
-    every cell takes its segment's mean over all the segment's hits. (B, 2, H, W)."""
+    every cell takes its segment's mean over all the segment's hits. (B, 2, H, W).
+
+    ``estimator`` (with ``keys``; pooled by definition): "median" takes each axis's median over
+    the segment's hits instead of the mean (a few cells paired with another surface no longer
+    pull the segment); "track" takes the radial median of the same, and the tangential one
+    from tracking the cell's row segment: (centroid of its segment now - centroid of the
+    segment of sweep k its index map hit, both in the current frame) / (t_current - t_k). A
+    pairing along one ray cannot see motion across it, a segment's centroid can (biased where
+    the visible part of the object changes)."""
+    if estimator not in PRIOR_ESTIMATORS:
+        raise ConfigError(f"model.motion_prior_estimator: expected one of {PRIOR_ESTIMATORS}, got {estimator!r}")
     ts = batch["sweep_timestamps_us"]  # (B, K) microseconds
     dt = ((ts[:, -1:] - ts[:, :-1]).to(torch.float64) * 1e-6).float().clamp(min=1e-3)  # (B, K-1) s
     hit = (batch["current_index"] >= 0).float()  # (B, K-1, H, W)
@@ -354,6 +366,14 @@ def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: fl
     if agree_mps > 0:  # and one whose velocity disagrees with the sweeps' median
         med = torch.where(hit[:, :, None] > 0, vel, torch.nan).nanmedian(dim=1).values  # (B, 2, H, W)
         hit = hit * ((vel - med[:, None]).abs().amax(2) <= agree_mps).float()
+    if estimator != "mean" and keys is not None:
+        current = batch["valid"][:, -1:]  # (B, 1, H, W)
+        v = segment_median(vel, (hit > 0) & current, keys)  # (B, 2, H, W)
+        if estimator == "track":
+            tracked, tracked_hit = tracked_velocity(batch, dt, max_mps)
+            tangential = segment_median(tracked[:, :, 1:], tracked_hit & current, keys)
+            v = torch.cat((v[:, :1], tangential), dim=1)
+        return v
     n = hit.sum(1)[:, None]  # (B, 1, H, W)
     total = (vel * hit[:, :, None]).sum(1)  # (B, 2, H, W)
     if pool and keys is not None:  # every cell: the mean over all hits of its row segment
@@ -367,6 +387,24 @@ def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: fl
         fill = seg[:, :2] / seg[:, 2:].clamp(min=1e-6)
         v = torch.where(any_hit > 0, v, fill * (seg[:, 2:] > 0))
     return v
+
+
+def tracked_velocity(batch: dict[str, Tensor], dt: Tensor, max_mps: float) -> tuple[Tensor, Tensor]:
+    """Velocity of every current cell's row segment against the segment of each past sweep k
+    that the cell's index map hit: (centroid now - centroid then) / dt[k], both centroids in the
+    current frame (rvmodel.segments.segment_centroids), in the cell's ray frame. Returns the
+    velocities (B, K-1, 2, H, W) m/s and where they hold (B, K-1, H, W) bool: a hit, and no
+    more than ``max_mps`` along either axis. dt: (B, K-1) seconds from sweep k to current."""
+    f, valid = batch["features"], batch["valid"]  # (B, K, 6, H, W), (B, K, H, W)
+    B, K, _, H, W = f.shape
+    cen = segment_centroids(f.flatten(0, 1), valid.flatten(0, 1)).reshape(B, K, H * W, 2)
+    j = batch["current_index"].long()  # (B, K-1, H, W) cell of sweep k, -1 none
+    then = torch.gather(cen[:, :-1], 2, j.clamp(min=0).reshape(B, K - 1, H * W, 1).expand(-1, -1, -1, 2))
+    d = (cen[:, -1:] - then).reshape(B, K - 1, H, W, 2) / dt[:, :, None, None, None]
+    az = f[:, -1, AZIMUTH][:, None]  # (B, 1, H, W) the current cell's azimuth
+    c, s = torch.cos(az), torch.sin(az)
+    vel = torch.stack((c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]), dim=2)
+    return vel, (j >= 0) & (vel.abs().amax(2) <= max_mps)
 
 
 def _rotate_channels(v: Tensor, angle: Tensor) -> Tensor:
@@ -491,7 +529,8 @@ class RVFuseNet(nn.Module):
                                 motion=cfg.motion_frame == "sensor")
         if cfg.motion_prior:  # the head's motion is the residual of a constant-velocity forecast
             vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps, cfg.motion_prior_agree_mps,
-                                   pool=cfg.motion_prior_pool)  # (B, 2, H, W)
+                                   pool=cfg.motion_prior_pool,
+                                   estimator=cfg.motion_prior_estimator)  # (B, 2, H, W)
             T = cfg.future_steps
             hold = 0.5 * torch.arange(1, T + 1, device=vel.device, dtype=vel.dtype)  # (T,) s
             prior = vel[:, None] * hold[None, :, None, None, None]  # (B, T, 2, H, W) metres

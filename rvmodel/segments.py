@@ -28,6 +28,8 @@ from torch import Tensor
 
 from rvmodel.targets import ELEVATION, RANGE, cell_geometry
 
+RANGE_CURRENT, AZIMUTH_CURRENT = 3, 4  # feature channels range_current_m, azimuth_current_rad
+
 GEOMETRY_CHANNELS = 6
 COMPONENT_CHANNELS = 8
 
@@ -60,6 +62,46 @@ def segment_mean(x: Tensor, keys: Tensor, valid: Tensor) -> Tensor:
     count = v.new_zeros(N * H * W).index_add(0, k, v)
     mean = (total / count.clamp(min=1)[:, None])[k] * v[:, None]  # (NHW, D)
     return mean.reshape(N, H, W, D).permute(0, 3, 1, 2)
+
+
+def segment_median(x: Tensor, weight: Tensor, keys: Tensor) -> Tensor:
+    """Per cell, the median of the samples ``x`` (N, S, D, H, W: S samples per cell) with
+    ``weight`` (N, S, H, W) true, taken over all samples of the cell's segment (``keys``
+    (N, H, W), flat ids into N * H * W), each of the D channels on its own; the mean of the
+    two middle samples where their number is even. (N, D, H, W); 0 where the segment has none.
+    One sort per channel by segment * span + value in float64 (span > the values' range, so
+    segments never interleave; values closer than float64 rounding may swap, which moves the
+    median by no more than that).
+    """
+    N, S, D, H, W = x.shape
+    k = keys[:, None].expand(N, S, H, W)[weight]  # (n,) segment of every sample
+    vals = x.permute(0, 1, 3, 4, 2)[weight]  # (n, D)
+    count = torch.zeros(N * H * W, dtype=torch.int64, device=x.device).index_add(
+        0, k, torch.ones_like(k))  # (NHW,) samples per segment
+    out = x.new_zeros(N * H * W, D)
+    if len(k):
+        first = torch.cumsum(count, 0) - count  # where each segment's run starts once sorted
+        lo = (first + (count - 1).clamp(min=0) // 2).clamp(max=len(k) - 1)  # middle sample(s)
+        hi = (first + count // 2).clamp(max=len(k) - 1)
+        v64 = vals.to(torch.float64)
+        low, span = v64.amin(0), (v64.amax(0) - v64.amin(0)) + 1.0  # (D,)
+        for d in range(D):  # one sort by (segment, value): runs of sorted values
+            order = torch.argsort(k.to(torch.float64) * span[d] + (v64[:, d] - low[d]))
+            v = vals[order, d]
+            out[:, d] = torch.where(count > 0, 0.5 * (v[lo] + v[hi]), 0.0)
+    return out[keys.reshape(-1)].reshape(N, H, W, D).permute(0, 3, 1, 2)
+
+
+def segment_centroids(features: Tensor, valid: Tensor) -> Tensor:
+    """(N, H, W, 2): the BEV mean of each cell's row segment, every point taken in the current
+    sensor frame (features channels range_current_m, azimuth_current_rad and elevation_rad; the
+    segments are cut in the sweep's own image). features: (N, 6, H, W), valid (N, H, W)."""
+    keys = row_segments(features, valid)
+    rxy = features[:, RANGE_CURRENT] * torch.cos(features[:, ELEVATION])
+    az = features[:, AZIMUTH_CURRENT]
+    p = torch.stack((rxy * torch.cos(az), rxy * torch.sin(az)), dim=-1).reshape(-1, 2)
+    mean, _ = _group_mean(p, valid.reshape(-1).to(p.dtype), keys.reshape(-1))
+    return mean.reshape(*valid.shape, 2)
 
 
 def _group_mean(points: Tensor, weight: Tensor, k: Tensor) -> tuple[Tensor, Tensor]:

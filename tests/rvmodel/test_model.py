@@ -157,6 +157,48 @@ def test_measured_velocity_from_the_offsets_into_current() -> None:
     torch.testing.assert_close(measured_velocity(batch, None, max_mps=40.0, agree_mps=4.0)[0, :, 0, 0], v_true)
 
 
+def _crossing_batch(vy: float, dt: float = 0.1) -> tuple[dict, torch.Tensor]:
+    """K = 2 sweeps of one row: a wall of 4 points at x = 10 m, y = -0.3..0.3 now, moving along
+    +y (across the rays) at vy m/s; sweep 0 is dt s earlier. Current cells 0-2 hit the past
+    points that lie on their rays (the same surface, so the offsets are 0); cell 3 no hit."""
+    W = 4
+    f = torch.zeros(1, 2, 6, 1, W)
+    now = [(10.0, -0.3 + 0.2 * j) for j in range(W)]
+    then = [(x, y - vy * dt) for x, y in now]
+    for k, pts in ((0, then), (1, now)):
+        for j, (x, y) in enumerate(pts):
+            r, az = math.hypot(x, y), math.atan2(y, x)
+            f[0, k, 0, 0, j], f[0, k, 1, 0, j] = r, az  # own frame (ego at rest: the same)
+            f[0, k, 3, 0, j], f[0, k, 4, 0, j] = r, az  # current frame
+    shift = round(vy * dt / 0.2)  # the past cell on the same ray
+    index = torch.full((1, 1, 1, W), -1, dtype=torch.int64)
+    for j in range(W):
+        if 0 <= j + shift < W:
+            index[0, 0, 0, j] = j + shift
+    batch = {"features": f, "valid": torch.ones(1, 2, 1, W, dtype=torch.bool),
+             "sweep_timestamps_us": torch.tensor([[0, int(dt * 1e6)]]), "current_index": index,
+             "current_offset": torch.zeros(1, 1, 3, 1, W)}
+    return batch, row_segments(f[:, -1], batch["valid"][:, -1])
+
+
+def test_tracked_prior_sees_motion_across_the_rays() -> None:
+    """The offsets of a surface moving along itself are 0 (one ray pairs two points of the
+    same wall): mean and median measure nothing; tracking the segment's centroid does."""
+    batch, keys = _crossing_batch(vy=2.0)
+    for estimator in ("mean", "median"):
+        v = measured_velocity(batch, keys, 40.0, pool=True, estimator=estimator)
+        assert float(v.abs().max()) == 0.0
+    v = measured_velocity(batch, keys, 40.0, pool=True, estimator="track")  # (1, 2, 1, 4)
+    az = batch["features"][0, -1, 1, 0]
+    torch.testing.assert_close(v[0, 0, 0], torch.zeros(4))  # radial: the offsets' median
+    # +y in the ray frame of each hit cell (0-2), the segment's median of those for every cell
+    torch.testing.assert_close(v[0, 1, 0], (2.0 * torch.cos(az[:3])).median().expand(4))
+    fast, fast_keys = _crossing_batch(vy=60.0, dt=0.01)  # 60 m/s: above the limit, ignored
+    assert float(measured_velocity(fast, fast_keys, 40.0, pool=True, estimator="track").abs().max()) == 0.0
+    with pytest.raises(ConfigError, match="motion_prior_estimator"):
+        measured_velocity(batch, keys, 40.0, estimator="mode")
+
+
 @pytest.mark.parametrize("gate", [False, True])
 def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig, batch: dict, gate: bool) -> None:
     cfg = replace(tiny.model, motion_prior=True, motion_prior_gate=gate)

@@ -19,8 +19,10 @@ from rvmodel.model import RVFuseNet, input_channels
 from rvmodel.segments import (
     component_geometry,
     row_segments,
+    segment_centroids,
     segment_geometry,
     segment_mean,
+    segment_median,
     surface_components,
 )
 from tests.rvmodel.samples import make_sample
@@ -74,6 +76,44 @@ def test_segment_mean_stays_inside_a_run_and_ignores_empty_cells() -> None:
     x = torch.tensor([[[[1.0, 3.0, 7.0, 100.0]]]], dtype=torch.float64)  # (1, 1, 1, W)
     m = segment_mean(x, row_segments(f, v), v)[0, 0, 0].tolist()
     assert m == [2.0, 2.0, 7.0, 0.0]
+
+
+def test_segment_median_matches_numpy_per_segment_and_axis() -> None:
+    """Random samples (N = 2 images, S = 3 per cell, D = 2 axes) in random segments, some
+    samples masked out: every cell gets its segment's numpy median of the kept samples."""
+    g = torch.Generator().manual_seed(0)
+    N, S, D, H, W = 2, 3, 2, 3, 5
+    x = torch.randn(N, S, D, H, W, generator=g, dtype=torch.float64)
+    weight = torch.rand(N, S, H, W, generator=g) > 0.4
+    weight[1, :, 2] = False  # image 1, row 2: no sample at all
+    keys = (torch.arange(N * H).reshape(N, H, 1) * W + torch.randint(0, 2, (N, H, W), generator=g))
+    med = segment_median(x, weight, keys).numpy()
+    xs, ws, ks = x.numpy(), weight.numpy(), keys.numpy()
+    checked = 0
+    for n in range(N):
+        for r in range(H):
+            for c in range(W):
+                same = ks[n] == ks[n, r, c]  # (H, W) the cell's segment
+                for d in range(D):
+                    kept = xs[n, :, d][ws[n] & same[None]]
+                    want = np.median(kept) if len(kept) else 0.0
+                    assert med[n, d, r, c] == pytest.approx(want, abs=1e-12)
+                    checked += len(kept) > 0
+    assert checked > N * H * W  # most cells had samples; row 2 of image 1 had none
+    assert np.all(med[1, :, 2] == 0.0)
+
+
+def test_segment_centroids_are_in_the_current_frame() -> None:
+    """The centroid uses range_current_m / azimuth_current_rad (channels 3, 4), not the sweep's
+    own range and azimuth; the segments are cut in the sweep's own image."""
+    f, v = _row([(10.0, -0.2), (10.0, 0.0), (10.0, 0.2), (30.0, 5.0)])
+    moved = [(12.0, 1.0), (12.0, 1.2), (12.0, 1.4), (31.0, 6.0)]  # the points in the current frame
+    for j, (x, y) in enumerate(moved):
+        f[0, 3, 0, j], f[0, 4, 0, j] = math.hypot(x, y), math.atan2(y, x)
+    cen = segment_centroids(f, v)[0, 0]  # (W, 2)
+    for j in range(3):
+        torch.testing.assert_close(cen[j], torch.tensor([12.0, 1.2], dtype=torch.float64))
+    torch.testing.assert_close(cen[3], torch.tensor([31.0, 6.0], dtype=torch.float64))
 
 
 OPTIONS: tuple[tuple[dict[str, object], int], ...] = (  # (ModelConfig overrides, extra input channels)
