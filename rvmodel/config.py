@@ -94,6 +94,8 @@ class ModelConfig:
     # axis), "track" (radial: the median; tangential: the segment's centroid tracked through
     # the index maps): rvmodel.model.measured_velocity
     motion_prior_estimator: PriorEstimator = "mean"
+    # "track": > 0, a tracked sample whose radial velocity differs from the offsets' by more is dropped
+    motion_prior_track_agree_mps: float = 0.0
     offset_scale_m: float = 2.0  # normalisation of warp / current offsets
     motion_scale_m: float = 2.0  # box head output unit of motion per 0.5 s future step
 

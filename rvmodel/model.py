@@ -337,7 +337,8 @@ def sensor_to_ray(box: Tensor, azimuth: Tensor, *, heading: bool, motion: bool) 
 
 
 def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: float,
-                      agree_mps: float = 0.0, pool: bool = False, estimator: str = "mean") -> Tensor:
+                      agree_mps: float = 0.0, pool: bool = False, estimator: str = "mean",
+                      track_agree_mps: float = 0.0) -> Tensor:
     """Each current cell's BEV velocity (m/s, ray frame: radial, tangential) measured from the
     past sweeps: -current_offset[k] / (t_current - t_k), averaged over the sweeps whose index
     map hit the cell. A cell no sweep hit takes the hit-weighted mean of its row segment
@@ -352,7 +353,9 @@ def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: fl
     from tracking the cell's row segment: (centroid of its segment now - centroid of the
     segment of sweep k its index map hit, both in the current frame) / (t_current - t_k). A
     pairing along one ray cannot see motion across it, a segment's centroid can (biased where
-    the visible part of the object changes)."""
+    the visible part of the object changes). With ``track_agree_mps`` > 0 a tracked sample
+    counts only where its radial velocity is within that of the offsets' at the same cell and
+    sweep: a centroid that moved because the visible part changed moves along the ray too."""
     if estimator not in PRIOR_ESTIMATORS:
         raise ConfigError(f"model.motion_prior_estimator: expected one of {PRIOR_ESTIMATORS}, got {estimator!r}")
     ts = batch["sweep_timestamps_us"]  # (B, K) microseconds
@@ -371,6 +374,8 @@ def measured_velocity(batch: dict[str, Tensor], keys: Tensor | None, max_mps: fl
         v = segment_median(vel, (hit > 0) & current, keys)  # (B, 2, H, W)
         if estimator == "track":
             tracked, tracked_hit = tracked_velocity(batch, dt, max_mps)
+            if track_agree_mps > 0:
+                tracked_hit = tracked_hit & (hit > 0) & ((tracked[:, :, 0] - vel[:, :, 0]).abs() <= track_agree_mps)
             tangential = segment_median(tracked[:, :, 1:], tracked_hit & current, keys)
             v = torch.cat((v[:, :1], tangential), dim=1)
         return v
@@ -530,7 +535,8 @@ class RVFuseNet(nn.Module):
         if cfg.motion_prior:  # the head's motion is the residual of a constant-velocity forecast
             vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps, cfg.motion_prior_agree_mps,
                                    pool=cfg.motion_prior_pool,
-                                   estimator=cfg.motion_prior_estimator)  # (B, 2, H, W)
+                                   estimator=cfg.motion_prior_estimator,
+                                   track_agree_mps=cfg.motion_prior_track_agree_mps)  # (B, 2, H, W)
             T = cfg.future_steps
             hold = 0.5 * torch.arange(1, T + 1, device=vel.device, dtype=vel.dtype)  # (T,) s
             prior = vel[:, None] * hold[None, :, None, None, None]  # (B, T, 2, H, W) metres

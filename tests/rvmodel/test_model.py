@@ -193,6 +193,16 @@ def test_tracked_prior_sees_motion_across_the_rays() -> None:
     torch.testing.assert_close(v[0, 0, 0], torch.zeros(4))  # radial: the offsets' median
     # +y in the ray frame of each hit cell (0-2), the segment's median of those for every cell
     torch.testing.assert_close(v[0, 1, 0], (2.0 * torch.cos(az[:3])).median().expand(4))
+    torch.testing.assert_close(measured_velocity(batch, keys, 40.0, pool=True, estimator="track",
+                                                 track_agree_mps=2.0), v)  # radially they agree
+    # the offsets say the wall recedes at 10 m/s, its centroid did not: with track_agree_mps
+    # the tracked samples disagree along the ray (10 > 2 m/s) and are dropped
+    batch["current_offset"][0, 0, 0] = -1.0
+    torch.testing.assert_close(measured_velocity(batch, keys, 40.0, pool=True, estimator="track")[0, 1, 0],
+                               v[0, 1, 0])  # without the check: the same tangential
+    checked = measured_velocity(batch, keys, 40.0, pool=True, estimator="track", track_agree_mps=2.0)
+    torch.testing.assert_close(checked[0, 0, 0], torch.full((4,), 10.0))
+    assert float(checked[0, 1].abs().max()) == 0.0
     fast, fast_keys = _crossing_batch(vy=60.0, dt=0.01)  # 60 m/s: above the limit, ignored
     assert float(measured_velocity(fast, fast_keys, 40.0, pool=True, estimator="track").abs().max()) == 0.0
     with pytest.raises(ConfigError, match="motion_prior_estimator"):
