@@ -38,6 +38,18 @@ from rvmodel.targets import build_targets  # noqa: E402
 KL = {"fused": loss_mod.scaled_laplace_kl, "two-part": loss_mod.two_part_laplace_kl}
 
 
+def tiny_batches(config: Path, cache: str | None, workdir: Path, n: int) -> tuple[TrainConfig, list[dict]]:
+    """The config and its first ``n`` training batches (its batch size, split and crop) from
+    ``cache``, or from bench_stream's cache built under ``workdir``."""
+    cfg = TrainConfig.from_toml(config)
+    d = cfg.data
+    stream = CacheStream(cache or build_cache(workdir), batch_size=d.batch_size, seed=0,
+                         shuffle=d.shuffle, block_size=d.block_size, split=d.split, variants=d.variants, scenes=d.scenes,
+                         crop_width=d.crop_width, crop_center_deg=d.crop_center_deg)
+    loader = StreamLoader(stream)
+    return cfg, [next(loader) for _ in range(n)]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", help="cache URL (default: bench_stream's, built under --workdir)")
@@ -47,13 +59,8 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    cfg = TrainConfig.from_toml(args.config)
+    cfg, batches = tiny_batches(args.config, args.cache, args.workdir, args.batches)
     d = cfg.data
-    stream = CacheStream(args.cache or build_cache(args.workdir), batch_size=d.batch_size, seed=0,
-                         shuffle=d.shuffle, block_size=d.block_size, split=d.split, variants=d.variants, scenes=d.scenes,
-                         crop_width=d.crop_width, crop_center_deg=d.crop_center_deg)
-    loader = StreamLoader(stream)
-    batches = [next(loader) for _ in range(args.batches)]
     targets = [build_targets(b, min_motion_m=cfg.loss.min_motion_m) for b in batches]
     torch.manual_seed(0)
     model = RVFuseNet(cfg.model)

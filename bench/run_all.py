@@ -26,6 +26,7 @@ BENCHES: dict[str, list[str]] = {
     "mcap": ["-m", "bench.bench_mcap", "--scenes", "2", "--seconds", "8", "--repeats", "3"],
     "stream": ["bench/bench_stream.py"],
     "loss": ["-m", "bench.bench_loss"],
+    "prior": ["-m", "bench.bench_prior"],
     "eval": ["-m", "bench.bench_eval", "--repeats", "3"],
     "gpu_train": ["bench/gpu_train.py", "--smoke"],
 }
