@@ -66,18 +66,21 @@ without a hit taking its segment's), a learned per-step gate sigmoid(g(y)) on th
 as the motion channels, so a radial mover's measured velocity is exact (on data seed 0's
 mini_val trucks the measured radial offset is 1.01 of the true motion, median error 0.06 m);
 the offsets cannot see motion across the ray beyond a cell's width (the index map pairs cells
-of one direction). Session 10 (``motion_prior_estimator = "track"``, ``motion_prior_track_agree_mps
-= 2``, in every config): the radial velocity is the segment's *median* over its hits (a few
-cells paired with the background behind an edge pulled the mean: a vehicle 37 m away on data
-seed 1's mini_val measured 15.1 m/s by the mean, 16.8-17.1 by each sweep's median, true 16.8), and the tangential one comes from tracking
-the segment: its centroid now minus the centroid of the past sweep's row segment that each hit
-pairs with, both in the current frame, over the time between (``tracked_velocity``), kept where
-that track's radial velocity agrees with the offsets' within 2 m/s (a centroid that moved because
-the visible part changed moves along the ray too). On the held-out scenes this recovered a
-third of the tangential velocity the offsets miss (data seed 1's mini_val movers: mean error
-3.48 -> 2.42 m/s, their mean |tangential| 3.51; the agreement check halves the tracked error
-on static objects, 0.77 -> 0.41 m/s) and lowered forecasts' L2 on every set (README, session 10). Without it the model
-under-predicted the held-out trucks' speed with the offsets in its input (every cell with
+of one direction). Session 10 (``motion_prior_estimator = "track"``,
+``motion_prior_track_agree_mps = 2``, in every config): the radial velocity is the segment's
+*median* over its hits (a few cells paired with the background behind an edge pulled the mean: a
+vehicle 37 m away on data seed 1's mini_val measured 15.1 m/s by the mean, 16.8-17.1 by each
+sweep's median, true 16.8), and the tangential one comes from tracking the segment: its centroid
+now minus the centroid of the past sweep's row segment that each hit pairs with, both in the
+current frame, over the time between (``tracked_velocity``), kept where that track's radial
+velocity agrees with the offsets' within 2 m/s (a centroid that moved because the visible part
+changed moves along the ray too). On the held-out scenes this recovered a third of the
+tangential velocity the offsets miss (data seed 1's mini_val movers: mean error 3.48 -> 2.42
+m/s, their mean |tangential| 3.51; the agreement check halves the tracked error on static
+objects, 0.77 -> 0.41 m/s); trained on data seeds 1 and 2 it forecast better on every held-out
+set and seed (data seed 1's mini_val at 1 s: 0.31-0.35 -> 0.24-0.25x zero motion), trained on
+data seed 0 it detected less (mini_val AP_0.5 mean 0.55 -> 0.46; README, session 10).
+Session 9's prior, before this: without it the model under-predicted the held-out trucks' speed with the offsets in its input (every cell with
 both hits: median 0.67 of the true 3 s displacement, 0.93 on the training scenes), and a
 linear path from the same offsets into the motion channels (``motion_skip``, off) did not
 change that (0.66). A departure from the paper, whose head learns the whole trajectory.
