@@ -50,8 +50,10 @@ def tiny_batches(config: Path, cache: str | None, workdir: Path, n: int) -> tupl
     return cfg, [next(loader) for _ in range(n)]
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def tiny_bench_setup(doc: str | None) -> tuple[argparse.Namespace, TrainConfig, list[dict]]:
+    """The command line of a tiny-step benchmark (--cache, --workdir, --config, --batches,
+    --rounds), one thread, and its config and batches (``tiny_batches``)."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", help="cache URL (default: bench_stream's, built under --workdir)")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/rvfuse-bench-stream"))
     ap.add_argument("--config", type=Path, default=ROOT / "pipelines" / "configs" / "train-tiny.toml")
@@ -60,6 +62,11 @@ def main() -> int:
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg, batches = tiny_batches(args.config, args.cache, args.workdir, args.batches)
+    return args, cfg, batches
+
+
+def main() -> int:
+    args, cfg, batches = tiny_bench_setup(__doc__)
     d = cfg.data
     targets = [build_targets(b, min_motion_m=cfg.loss.min_motion_m) for b in batches]
     torch.manual_seed(0)

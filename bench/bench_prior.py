@@ -21,16 +21,13 @@ import os
 for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ[_v] = "1"
 
-import argparse  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
 
-from bench.bench_loss import tiny_batches  # noqa: E402
-from bench.bench_stream import ROOT  # noqa: E402
+from bench.bench_loss import tiny_bench_setup  # noqa: E402
 from rvmodel import loss as loss_mod  # noqa: E402
 from rvmodel.config import PRIOR_ESTIMATORS  # noqa: E402
 from rvmodel.model import RVFuseNet, measured_velocity  # noqa: E402
@@ -39,15 +36,7 @@ from rvmodel.targets import build_targets  # noqa: E402
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cache", help="cache URL (default: bench_stream's, built under --workdir)")
-    ap.add_argument("--workdir", type=Path, default=Path("/tmp/rvfuse-bench-stream"))
-    ap.add_argument("--config", type=Path, default=ROOT / "pipelines" / "configs" / "train-tiny.toml")
-    ap.add_argument("--batches", type=int, default=6)
-    ap.add_argument("--rounds", type=int, default=5)
-    args = ap.parse_args()
-    torch.set_num_threads(1)
-    cfg, batches = tiny_batches(args.config, args.cache, args.workdir, args.batches)
+    args, cfg, batches = tiny_bench_setup(__doc__)
     targets = [build_targets(b, min_motion_m=cfg.loss.min_motion_m) for b in batches]
     keys = [row_segments(b["features"][:, -1], b["valid"][:, -1]) for b in batches]
     m = cfg.model
