@@ -413,7 +413,8 @@ def tracked_velocity(batch: dict[str, Tensor], dt: Tensor, max_mps: float) -> tu
     current frame (rvmodel.segments.segment_centroids), in the cell's ray frame. Returns the
     velocities (B, K-1, 2, H, W) m/s and where they hold (B, K-1, H, W) bool: a hit, and no
     more than ``max_mps`` along either axis. dt: (B, K-1) seconds from sweep k to current."""
-    f, valid = batch["features"], batch["valid"]  # (B, K, 6, H, W), (B, K, H, W)
+    # a measurement, like the offsets: no gradient into the features it reads
+    f, valid = batch["features"].detach(), batch["valid"]  # (B, K, 6, H, W), (B, K, H, W)
     B, K, _, H, W = f.shape
     cen = segment_centroids(f.flatten(0, 1), valid.flatten(0, 1)).reshape(B, K, H * W, 2)
     j = batch["current_index"].long()  # (B, K-1, H, W) cell of sweep k, -1 none

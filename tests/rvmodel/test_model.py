@@ -220,7 +220,9 @@ def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig
     with torch.no_grad():
         diff = model(batch)["box"] - plain(batch)["box"]
     keys = row_segments(batch["features"][:, -1], batch["valid"][:, -1])
-    vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps, cfg.motion_prior_agree_mps, pool=cfg.motion_prior_pool)
+    vel = measured_velocity(batch, keys, cfg.motion_prior_max_mps, cfg.motion_prior_agree_mps, pool=cfg.motion_prior_pool,
+                            estimator=cfg.motion_prior_estimator, track_agree_mps=cfg.motion_prior_track_agree_mps)
+    assert cfg.motion_prior_estimator == "track"  # the recipe's
     opening = torch.sigmoid(torch.tensor(3.0)) if gate else torch.tensor(1.0)  # the gate starts open
     for t in range(1, cfg.future_steps + 1):  # c_t - c_0 gains v * 0.5 t s, ray frame
         torch.testing.assert_close(diff[:, 2 + 4 * t: 4 + 4 * t], vel * 0.5 * t * opening, rtol=1e-5, atol=1e-5)
