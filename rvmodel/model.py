@@ -524,7 +524,8 @@ class RVFuseNet(nn.Module):
         y = self.backbone(fused)  # (B, c0, H, W)
         f, v = batch["features"][:, -1], batch["valid"][:, -1]  # current sweep
         keys = comp = None
-        if self.pool_block is not None or cfg.anchor != "cell":
+        pooled_prior = cfg.motion_prior and (cfg.motion_prior_pool or cfg.motion_prior_estimator != "mean")
+        if self.pool_block is not None or cfg.anchor != "cell" or pooled_prior:
             keys = row_segments(f, v)
             if cfg.component_pool or cfg.anchor == "component":
                 comp = surface_components(f, v, keys)

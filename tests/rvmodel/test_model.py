@@ -209,9 +209,11 @@ def test_tracked_prior_sees_motion_across_the_rays() -> None:
         measured_velocity(batch, keys, 40.0, estimator="mode")
 
 
-@pytest.mark.parametrize("gate", [False, True])
-def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig, batch: dict, gate: bool) -> None:
-    cfg = replace(tiny.model, motion_prior=True, motion_prior_gate=gate)
+@pytest.mark.parametrize(("gate", "segment_pool"), [(False, True), (True, True), (False, False)])
+def test_motion_prior_starts_the_forecast_at_constant_velocity(tiny: TrainConfig, batch: dict, gate: bool,
+                                                              segment_pool: bool) -> None:
+    """Without segment_pool the model still cuts the row segments the pooled prior needs."""
+    cfg = replace(tiny.model, motion_prior=True, motion_prior_gate=gate, segment_pool=segment_pool)
     torch.manual_seed(0)
     model = RVFuseNet(cfg).eval()
     torch.manual_seed(0)
