@@ -420,9 +420,7 @@ def tracked_velocity(batch: dict[str, Tensor], dt: Tensor, max_mps: float) -> tu
     j = batch["current_index"].long()  # (B, K-1, H, W) cell of sweep k, -1 none
     then = torch.gather(cen[:, :-1], 2, j.clamp(min=0).reshape(B, K - 1, H * W, 1).expand(-1, -1, -1, 2))
     d = (cen[:, -1:] - then).reshape(B, K - 1, H, W, 2) / dt[:, :, None, None, None]
-    az = f[:, -1, AZIMUTH][:, None]  # (B, 1, H, W) the current cell's azimuth
-    c, s = torch.cos(az), torch.sin(az)
-    vel = torch.stack((c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]), dim=2)
+    vel = rotate(d, -f[:, -1, AZIMUTH][:, None]).movedim(-1, 2)  # into the current cell's ray frame
     return vel, (j >= 0) & (vel.abs().amax(2) <= max_mps)
 
 

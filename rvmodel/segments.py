@@ -26,9 +26,14 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from rvmodel.targets import ELEVATION, RANGE, cell_geometry
-
-RANGE_CURRENT, AZIMUTH_CURRENT = 3, 4  # feature channels range_current_m, azimuth_current_rad
+from rvmodel.targets import (
+    AZIMUTH_CURRENT,
+    ELEVATION,
+    RANGE,
+    RANGE_CURRENT,
+    bev_point,
+    cell_geometry,
+)
 
 GEOMETRY_CHANNELS = 6
 COMPONENT_CHANNELS = 8
@@ -97,9 +102,7 @@ def segment_centroids(features: Tensor, valid: Tensor) -> Tensor:
     sensor frame (features channels range_current_m, azimuth_current_rad and elevation_rad; the
     segments are cut in the sweep's own image). features: (N, 6, H, W), valid (N, H, W)."""
     keys = row_segments(features, valid)
-    rxy = features[:, RANGE_CURRENT] * torch.cos(features[:, ELEVATION])
-    az = features[:, AZIMUTH_CURRENT]
-    p = torch.stack((rxy * torch.cos(az), rxy * torch.sin(az)), dim=-1).reshape(-1, 2)
+    p = bev_point(features[:, RANGE_CURRENT], features[:, AZIMUTH_CURRENT], features[:, ELEVATION]).reshape(-1, 2)
     mean, _ = _group_mean(p, valid.reshape(-1).to(p.dtype), keys.reshape(-1))
     return mean.reshape(*valid.shape, 2)
 

@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 RANGE, AZIMUTH, ELEVATION = 0, 1, 5  # feature channels used (rvdata.contract.FEATURE_CHANNELS)
+RANGE_CURRENT, AZIMUTH_CURRENT = 3, 4  # ... range_current_m, azimuth_current_rad
 
 
 def encoding_channels(future_steps: int) -> int:
@@ -60,10 +61,14 @@ def cell_geometry(features_current: Tensor) -> tuple[Tensor, Tensor]:
 
     features_current: (B, 6, H, W). Returns xy (B, H, W, 2) in metres and azimuth (B, H, W).
     """
-    r = features_current[:, RANGE]
     az = features_current[:, AZIMUTH]
-    horiz = r * torch.cos(features_current[:, ELEVATION])  # (B, H, W) distance in the xy plane
-    return torch.stack((horiz * torch.cos(az), horiz * torch.sin(az)), dim=-1), az
+    return bev_point(features_current[:, RANGE], az, features_current[:, ELEVATION]), az
+
+
+def bev_point(range_m: Tensor, azimuth: Tensor, elevation: Tensor) -> Tensor:
+    """(..., 2) ground-plane point of spherical coordinates (range, azimuth, elevation) (...)."""
+    horiz = range_m * torch.cos(elevation)  # distance in the xy plane
+    return torch.stack((horiz * torch.cos(azimuth), horiz * torch.sin(azimuth)), dim=-1)
 
 
 def encode_cell_boxes(boxes: Tensor, cell_xy: Tensor, cell_azimuth: Tensor) -> Tensor:
