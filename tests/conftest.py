@@ -1,4 +1,4 @@
-"""Session-wide fixtures live in tests/fixtures/*.py, one module per area.
+"""Fixtures shared by the whole test run live in tests/fixtures/*.py, one module per area.
 
 The suite runs single-threaded math (set before numpy / torch load): on a 2-core CI machine
 the tests' own worker processes (process pools, Ray, DDP ranks) already use the cores, and
