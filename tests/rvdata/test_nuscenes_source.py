@@ -210,7 +210,7 @@ def test_plan_nuscenes_releases_the_devkit_and_restores_gc(tiny_nuscenes):
 
     assert gc.isenabled()
     gc.collect()
-    before = devkits()  # e.g. the session's tiny_nuscenes_devkit
+    before = devkits()  # e.g. the test run's tiny_nuscenes_devkit
     gc.disable()  # nothing may be left for the collector to find
     try:
         plans = plan_nuscenes(tiny_nuscenes.dataroot, tiny_nuscenes.version)
