@@ -5,13 +5,17 @@ Which frames (DESIGN.md, "Sweeps of a frame"):
   annotation times when it has tracks, else at its first usable sweep.
 * From each anchor a grid of spacing dt = 1 / frame_rate_hz runs up to half a step before
   the next anchor; after the last anchor only the anchor itself, except for a plan anchored
-  at its first sweep, whose grid runs to its last sweep. So frames cover the annotated span
-  (no frame has labels it cannot know) and keyframes are always frames.
+  at its first sweep, whose grid runs to its last sweep plus the tolerance (a last sweep
+  within the tolerance of its grid time makes its frame, even when it came a little early).
+  So frames cover the annotated span (no frame has labels it cannot know) and keyframes are
+  always frames.
 * Each grid point takes the nearest usable sweep within ±sweep_tolerance_s; that sweep is
   ``current`` and t0 is its timestamp. History target k (k = 0..K-1, K-1 = current) is
   t0 - dt * (K-1-k) and takes the nearest usable sweep within the tolerance. A frame
   without a full history is skipped and counted.
 * Usable sweep: not in ``plan.bad_sweeps`` and with a finite pose.
+* A scene whose usable sweeps cannot give one frame (fewer than K, or spanning less than
+  (K-1) / frame_rate_hz) is an InputError "needs K sweeps ..., has N" (``assemble_frames``).
 
 Per frame: ``current_SE3_sensor[k] = inverse(global_SE3_sensor[current]) ∘
 global_SE3_sensor[k]`` ([K-1] exactly identity); ``ego_speed_mps`` = sensor displacement
@@ -49,6 +53,7 @@ __all__ = [
     "assemble_frames",
     "frame_schedule",
     "read_plan_sweep",
+    "too_short",
 ]
 
 logger = logging.getLogger(__name__)
@@ -143,14 +148,15 @@ def _nearest(
     return np.where(np.minimum(d_lo, d_hi) <= tol_us, best, -1)
 
 
-def _grid_times_us(plan: ScenePlan, usable: NDArray[np.bool_], dt_us: int) -> NDArray[np.int64]:
+def _grid_times_us(plan: ScenePlan, usable: NDArray[np.bool_], dt_us: int,
+                   tol_us: int = 0) -> NDArray[np.int64]:
     ts = plan.timestamps_us
     if plan.is_keyframe.any():
         anchors, end = np.unique(ts[plan.is_keyframe]), None
     elif plan.tracks:
         anchors, end = np.unique(np.concatenate([t.times_us for t in plan.tracks])), None
     elif usable.any():
-        anchors, end = ts[usable][:1], int(ts[usable][-1])
+        anchors, end = ts[usable][:1], int(ts[usable].max()) + tol_us
     else:
         return np.zeros(0, np.int64)
     grid: list[NDArray[np.int64]] = []
@@ -163,22 +169,46 @@ def _grid_times_us(plan: ScenePlan, usable: NDArray[np.bool_], dt_us: int) -> ND
     return np.concatenate(grid)
 
 
+def _usable(plan: ScenePlan) -> NDArray[np.bool_]:
+    """(S,) sweeps not in plan.bad_sweeps and with a finite pose."""
+    n = len(plan.timestamps_us)
+    usable = np.isfinite(plan.global_SE3_sensor).all(axis=(1, 2)) if n else np.zeros(0, bool)
+    for i in plan.bad_sweeps:
+        if 0 <= i < n:
+            usable[i] = False
+    return usable
+
+
+def too_short(plan: ScenePlan, config: BuildConfig) -> str | None:
+    """Why no frame can be built from the plan's usable sweeps (fewer than K, or spanning
+    less than (K-1) frame steps minus the tolerances), else None."""
+    k = config.num_sweeps
+    dt_s = 1.0 / config.frame_rate_hz
+    ts = np.asarray(plan.timestamps_us, np.int64)[_usable(plan)]
+    n = len(ts)
+    span_s = float(ts.max() - ts.min()) * 1e-6 if n else 0.0
+    need_s = (k - 1) * dt_s - 2 * config.sweep_tolerance_s
+    if n >= k and span_s >= need_s:
+        return None
+    total = len(plan.timestamps_us)
+    of = f" (of {total} in the log)" if total != n else ""
+    return (f"too short for num_sweeps = {k}: needs {k} sweeps over {(k - 1) * dt_s:.3g} s, "
+            f"has {n} usable sweeps{of} over {span_s:.3f} s; pass a smaller --num-sweeps")
+
+
 def frame_schedule(plan: ScenePlan, config: BuildConfig) -> FrameSchedule:
     """The frames of a plan: see the module docstring for the rules."""
     k = config.num_sweeps
     dt_us = round(1e6 / config.frame_rate_hz)
     tol_us = round(config.sweep_tolerance_s * 1e6)
     ts = np.asarray(plan.timestamps_us, np.int64)
-    usable = np.isfinite(plan.global_SE3_sensor).all(axis=(1, 2)) if len(ts) else np.zeros(0, bool)
-    for i in plan.bad_sweeps:
-        if 0 <= i < len(ts):
-            usable[i] = False
+    usable = _usable(plan)
     order = np.argsort(ts, kind="stable")
     good = order[usable[order]]  # usable sweep indices sorted by time
     bad = order[~usable[order]]
     good_ts, bad_ts = ts[good], ts[bad]
 
-    grid = _grid_times_us(plan, usable, dt_us)
+    grid = _grid_times_us(plan, usable, dt_us, tol_us)
     hit = _nearest(good_ts, grid, tol_us)
     grid_points_without_sweep = int(np.count_nonzero(hit < 0))
     current = np.unique(good[hit[hit >= 0]])  # dedupe; np.unique sorts by index...
@@ -245,6 +275,11 @@ def assemble_frames(
     table = TrackTable.from_tracks(plan.tracks, config.class_map)
     idx_all = schedule.sweep_indices
     if len(idx_all) == 0:
+        short = too_short(plan, config)
+        if short is not None:
+            paths = set(plan.sweep_paths)
+            raise InputError(short, path=next(iter(paths)) if len(paths) == 1 else None,
+                             scene=plan.scene)
         return
     # Sweeps with an index below keep_from[j] are not needed by frame j or any later one.
     keep_from = np.minimum.accumulate(idx_all.min(axis=1)[::-1])[::-1]

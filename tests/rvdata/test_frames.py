@@ -409,3 +409,35 @@ def test_synthetic_dropped_sweeps_match_a_brute_force_schedule(tiny_nuscenes, sc
         assert [f.sweep_indices[-1] for f in frames] == expected
         assert stats.grid_points_without_sweep == without_sweep
     assert gaps > 0
+
+
+def test_a_last_sweep_just_before_its_grid_time_makes_its_frame():
+    """Five 10 Hz sweeps, the last 330 us early: K = 5 still gives one frame (the grid of an
+    unanchored plan runs to the last sweep plus the tolerance)."""
+    plan = make_plan(0.4, jitter_us=0, keyframes=False)
+    plan = plan_with_times(plan, plan.timestamps_us[::2], last_shift_us=-330)
+    sched = frame_schedule(plan, BuildConfig(num_sweeps=5))
+    assert sched.sweep_indices.tolist() == [[0, 1, 2, 3, 4]]
+    assert sched.grid_points_without_sweep == 0
+
+
+def test_a_log_too_short_for_k_says_so():
+    plan = make_plan(0.4, jitter_us=0, keyframes=False)
+    plan = plan_with_times(plan, plan.timestamps_us[:6:2])  # 3 sweeps, 0.2 s
+    with pytest.raises(InputError, match=r"needs 5 sweeps over 0\.4 s, has 3 usable sweeps"):
+        list(assemble_frames(plan, BuildConfig(num_sweeps=5), read_sweep=CountingReader()))
+    assert len(list(assemble_frames(plan, BuildConfig(num_sweeps=3),
+                                    read_sweep=CountingReader()))) == 1
+
+
+def plan_with_times(plan: ScenePlan, times_us: np.ndarray, last_shift_us: int = 0) -> ScenePlan:
+    """The first len(times_us) sweeps of ``plan`` at these times (the last one shifted)."""
+    import dataclasses
+
+    n = len(times_us)
+    ts = np.asarray(times_us, np.int64).copy()
+    ts[-1] += last_shift_us
+    return dataclasses.replace(
+        plan, sweep_paths=plan.sweep_paths[:n], sweep_tokens=plan.sweep_tokens[:n],
+        timestamps_us=ts, global_SE3_sensor=plan.global_SE3_sensor[:n],
+        is_keyframe=np.zeros(n, bool))
