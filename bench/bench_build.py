@@ -7,7 +7,7 @@
    manifest), the conversion-phase frames/s (excluding planning), the ratio 2w / 1w, and
    each worker task's peak RSS from the build report, and the cores the build actually got
    (CPU seconds of the build and its workers / wall seconds): on a machine shared with
-   other busy sessions (Linux autogroup fair share) 2 workers may get no more CPU than 1,
+   other busy jobs (Linux autogroup fair share) 2 workers may get no more CPU than 1,
    and the ratio then says nothing about the build.
 2. Memory: one scene of 5 s and one of 20 s, each built alone: a worker's peak RSS per
    task should not grow with the scene's length (one scene at a time, a sliding window of

@@ -5,7 +5,7 @@ Measures, interleaved over several rounds (so contention hits both alike), on re
 of the tiny config (pipelines/configs/train-tiny.toml, its batch size and crop):
 * loss: rv_loss forward + backward from fixed model outputs, with
   ``rvmodel.loss.scaled_laplace_kl`` (one autograd function on contiguous tensors) and with
-  ``two_part_laplace_kl`` (the definition from detached copies, the code before session 9);
+  ``two_part_laplace_kl`` (the definition from detached copies, the earlier implementation);
 * step: one whole optimisation step (model forward, loss, backward, Adam) with each.
 Prints ms per batch, the ratio fused / two-part and the loss's share of a step. One thread.
 

@@ -1,7 +1,7 @@
 """What the motion prior's velocity estimators cost in a CPU training step, side by side in
 one run.
 
-``model.motion_prior_estimator``: "mean" (session 9: the row segment's mean of the offsets'
+``model.motion_prior_estimator``: "mean" (the row segment's mean of the offsets'
 velocities), "median" (its median per axis) and "track" (the median along the ray, the
 segment's tracked centroid across it, with the committed ``motion_prior_track_agree_mps``).
 Interleaved over several rounds (contention hits all alike), on real batches of the tiny config

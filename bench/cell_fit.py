@@ -1,5 +1,5 @@
 """How well a trained run's box head fits its own training samples, per cell: the spread of
-its t = 0 encoding against the targets' (README "Training recipe", session 4).
+its t = 0 encoding against the targets' (docs/training.md).
 
     OMP_NUM_THREADS=1 .venv/bin/python -m bench.cell_fit RUN --cache data/cache [--every 17]
 

@@ -1,4 +1,4 @@
-"""One row of the README's "Training recipe" table: train the tiny model with overrides on
+"""One row of docs/training.md's tables: train the tiny model with overrides on
 one split, evaluate on the held-out split, print one JSON line.
 
     OMP_NUM_THREADS=1 .venv/bin/python -m bench.train_heldout NAME --cache data/cache \

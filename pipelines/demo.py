@@ -87,9 +87,8 @@ def run_demo(out: Path, *, scenes: int, seconds: float, steps: int, workers: int
     cfg = TrainConfig.from_toml(CONFIG_DIR / "train-tiny.toml").with_overrides(
         steps=steps, eval_every=max(1, steps // 4))  # learning_curve.png: 4 held-out points
     # Train on mini_train only: the headline is measured on mini_val, never trained on.
-    # Batch 2, not the recipe's 4: at batch 4 a step costs ~180 ms on one core of session 9's
-    # machine but ~345 ms on 2 cores of session 8's (2000 steps: 11.5 min, over the demo's
-    # 10-minute budget; README "Training recipe", sessions 8 and 9).
+    # Batch 2, not the recipe's 4: a batch-4 step of the tiny model costs ~180-345 ms on this
+    # project's 2-core CPU machines, so 2000 steps would take 6-11.5 min (docs/training.md).
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, split=("mini_train",), batch_size=2))
     result = train(str(cache_url), run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(),
                    progress=_Bar("train"))

@@ -167,7 +167,7 @@ class LocalPoolEngine:
 class RayEngine:
     """Ray tasks (one CPU each) on a local ``ray.init`` or the cluster at ``address``.
 
-    A Ray session this engine starts is shut down by ``close``; one that was already
+    A Ray instance this engine starts is shut down by ``close``; one that was already
     running (``ray.is_initialized()``) is reused and left running.
     """
 

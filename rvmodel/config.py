@@ -56,7 +56,7 @@ class ModelConfig:
     # over each current-sweep cell's segment before the heads (one more residual block).
     segment_inputs: bool = False
     segment_pool: bool = False
-    # Surface components (rvmodel.segments, session 6): row segments joined across rows where
+    # Surface components (rvmodel.segments, off in every config): row segments joined across rows where
     # the surface is steep. ``component_inputs`` adds eight input channels per sweep (the
     # component's mean, visible height, top, rows, extents, size; scaled in rvmodel.model);
     # ``component_pool`` makes segment_pool average over the component instead of the row run.
@@ -137,7 +137,7 @@ class LossConfig:
 
     focal_gamma: float = 2.0
     alpha_0: float = 1.0
-    alpha_t: float = 0.1  # per future step (the paper: "cross-validation"; README: Training recipe)
+    alpha_t: float = 0.1  # per future step (the paper: 4; the recipe: 0.3, docs/training.md)
     beta_along: float = 2.0
     beta_cross: float = 1.0
     gt_scale_m: float = 0.1  # Laplace scale of the ground-truth corner distribution Q

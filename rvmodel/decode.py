@@ -21,8 +21,8 @@ For each class c (1..C), independently:
    1 / (s_AT s_CT); yaw (defined up to pi) the weighted doubled-angle mean. Score = mean
    p(c) of the cluster's cells; with ``score_scale_m`` s0 > 0 it is divided by
    1 + mean(s_AT s_CT) / s0^2 over the cells at t = 0 (an rvfuse addition: a box its cells
-   are unsure of ranks lower; README "Training recipe", session 5).
-4. With ``refine_faces`` (an rvfuse addition, README "Training recipe", session 7): each
+   are unsure of ranks lower; docs/training.md).
+4. With ``refine_faces`` (an rvfuse addition, docs/training.md): each
    cluster's t = 0 box is moved onto its own cells' points, one box axis at a time (length
    along the yaw, then width across it). Let q be the points' coordinates on the axis from
    the box centre, lo / hi their robust extremes (the (k+1)-th smallest / largest of n, k =
@@ -69,10 +69,10 @@ _NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], dty
 
 @dataclass(frozen=True)
 class DecodeConfig:
-    # Chosen on training samples (README "Training recipe"): per-cell centres of a small model
+    # Chosen on training samples (docs/training.md): per-cell centres of a small model
     # scatter by metres, so a 1 m bandwidth splits one vehicle into fragments that a 0.3 NMS
-    # keeps; clusters of fewer than 2 cells are dropped (session 5: 4 -> 2, and the score
-    # ranks by the cells' scales, score_scale_m = 1 m; training-sample AP_0.5 0.148 -> 0.239).
+    # keeps; clusters of fewer than 2 cells are dropped, and the score ranks by the cells'
+    # scales (score_scale_m = 1 m; training-sample AP_0.5 0.148 -> 0.239 with both).
     score_threshold: float = 0.5
     bandwidth_m: float = 2.0
     mean_shift_iterations: int = 5
@@ -83,9 +83,9 @@ class DecodeConfig:
     min_motion_m: float = 0.5
     scale_aggregation: Literal["fused", "mean"] = "fused"
     score_scale_m: float = 1.0  # 0: score = mean p(c); > 0: ranked by the cells' t = 0 scales too
-    # Step 4 (session 7): held-out AP_0.5 0.40 / 0.35 / 0.20 and AP_0.7 0.01 / 0.10 / 0.06 on
+    # Step 4: held-out AP_0.5 0.40 / 0.35 / 0.20 and AP_0.7 0.01 / 0.10 / 0.06 on
     # mini_val / seed-1 / seed-2 sets (means of four training seeds) against 0.21 / 0.33 / 0.19
-    # and 0.00 / 0.04 / 0.03 without (README "Training recipe", session 7).
+    # and 0.00 / 0.04 / 0.03 without (2026-12-15; docs/training.md).
     refine_faces: bool = True  # faces that face the sensor moved onto the cluster's points
     refine_percentile: float = 2.0  # robust extremes: at least 1, else this share (percent), left out
     refine_min_spread: float = 0.25  # a face is seen if its points span this share of it

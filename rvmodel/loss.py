@@ -19,8 +19,11 @@ four corners. KL of two Laplace distributions (mu1, b1) || (mu2, b2):
 The predicted heading is defined up to pi (doubled-angle encoding), so corners are matched
 in the better of the two orders (n, or n + 2 mod 4) per cell and step.
 
-Departures from the paper (each measured: README "Training recipe"; the paper gives no
-alpha / beta values, it sets them "using cross-validation"):
+The paper's implementation paragraph sets alpha_0 = 1, alpha_t = 4 for all t > 0, beta_AT = 2
+and beta_CT = 1 (its loss section says they were chosen by cross-validation); the defaults here
+keep alpha_0 and the betas, and the configs use alpha_t = 0.3 (docs/training.md).
+
+Departures from the paper (each measured: docs/training.md):
 * Gradients, not values: with ``scale_weight_power`` p > 0 the corner means get the KL's
   gradient times sigma^p (sigma detached; p = 1 is an L1 gradient, beta-NLL of Seitzer et
   al. 2022) and sigma gets the plain KL's gradient at detached means. The loss value and the
@@ -31,23 +34,23 @@ alpha / beta values, it sets them "using cross-validation"):
   heading) predicted and the others true. Same loss at the optimum, but a wrong heading or
   size no longer cancels the centre's corner gradient (an L1 corner loss sums four signs:
   with a 0.1 rad heading error on a 12 m bus the cross-track centre gradient falls from 0.95
-  to 0.025). Held-out AP_0.5 0.023 -> 0.248 (README "Training recipe").
+  to 0.025). Held-out AP_0.5 0.023 -> 0.248 (docs/training.md).
 * ``regression_weight`` w (L = L_cls + w L_reg; the paper: w = 1): 0.3 in every config. At 1
   the classifier stayed under-confident (cars: 21 % of their cells at p >= 0.5 in the seed-0
   scenes, four of five trained on, after 2000 steps); at 0.3 held-out AP_0.5 rose 0.15 -> 0.30 (mini_val), 0.16 -> 0.32, 0.04 -> 0.17 on
-  two other worlds, and the overfit guard reached its decode ceiling (README "Training recipe").
+  two other worlds, and the overfit guard reached its decode ceiling (docs/training.md).
 * ``cell_weight_power`` p: object j weighs |cells(j)|^p (0 = the paper's 1/M sum_j; kept).
 * ``encoding_l1`` w: each foreground cell's loss l_i gains w times the L1 distance of its
   t = 0 encoding (log l, log w, centre offset in the ray frame) to the true one. With the
   corner KL alone the box head's per-cell centre offsets stayed near their mean for the first
-  ~1000 steps (README "Training recipe"); the L1 on the offsets gives every cell its own
+  ~1000 steps (docs/training.md); the L1 on the offsets gives every cell its own
   signal from the start.
 * ``detach_future_origin``: a future step's box is its own motion added to a detached copy of
   the t = 0 centre and size (rvmodel.targets), so forecasting errors never move detections.
 * ``future_from_true_origin`` (training only): the future centres are the predicted motion
   added to the true t = 0 centre instead, so a future step's loss is its motion error alone
   (with the predicted origin the motion head also chases each cell's t = 0 centre error).
-  Off: held out it forecast worse (README "Training recipe", session 8).
+  Off: held out it forecast worse (docs/training.md).
 * The model's scale head reads detached features (rvmodel.model), and the future steps'
   motion and scales are parameterised in units of ``motion_scale_m`` per step.
 

@@ -19,77 +19,56 @@ Outputs per cell of the current image (see rvmodel.targets for the encoding):
 cls_logits (B, C+1, H, W), box (B, E, H, W) with E = 2 + 4 (T+1), log_sigma (B, 2 (T+1), H, W)
 with channel 2t + a for step t, axis a (0 along-track, 1 cross-track).
 
-Heads (departures from the paper, measured in the README's "Training recipe" table): the box
-head's motion channels of step t are its output times ``motion_scale_m * t`` (metres), so a
-3 s forecast of tens of metres is an output of order one that starts at zero motion; the
-scale head reads detached features and starts at a prior of ``t * motion_scale_m / 2`` m
-(1 m at t = 0), so that learning sigma never steers the backbone. ``input_height`` (off in
-every config: it lowered held-out AP) adds LaserNet's height channel z = r sin(phi).
-Row-segment context (rvmodel.segments, session 5; ``segment_inputs`` / ``segment_pool``, on in
-every config): each sweep's input gains six channels, the ray-frame offsets from the cell to the
-mean, first and last point of its run of the laser row, and the heads read the backbone
-features concatenated with their mean over the cell's run (one residual block): a small
-network sees where an object's visible face ends at any width. With ``loss.regression_weight
-= 0.3`` it raised held-out AP_0.5 on the seed-1 and seed-2 sets from 0.32 to 0.35 and from 0.17
-to 0.20 (two training seeds each; README "Training recipe"); without the reweighting it did
-not help.
-Surface components (session 6; ``component_inputs``, ``component_pool``, off): row segments
-joined across steep rows, eight geometry channels per sweep or the pooling group; and
-``anchor`` ("segment" / "component", default "cell"): the t = 0 centre offset as a residual
-from the run's or component's mean point. Measured and not kept: detection inside the seed
-spread or worse, forecasts worse (README "Training recipe", session 6).
-``heading_frame`` / ``motion_frame`` ("ray" default, or "sensor"; session 7): the box head
-predicts yaw (every step) and future motion in the current sensor's axes, turned into the
-ray-relative encoding by ``sensor_to_ray`` (the t = 0 centre offset stays ray-relative; loss and
-decode unchanged). The ray frame makes a heading that is constant in the sensor's axes (traffic
-along the ego's road) a function of the cell's column; in the sensor frame the median yaw
-error of matched boxes fell 0.19 -> 0.04 rad and held-out AP_0.7 rose 2-6x on two larger
-sets. Session 7 left it off (one seed of four stopped forecasting at batch 2); with batch 4
-and the direct offsets below every seed forecasts, and ``heading_frame = "sensor"`` is in every
-config (``motion_frame`` stays "ray").
-``direct_offsets`` (Incremental Fusion only; session 8, in every config): the fused image h_{K-1}
-is concatenated with [hit, current_offset[k]] of every past sweep k (4 (K-1) channels, the
-displacements Late Fusion gathers), so the backbone sees a moving object's 0.1-0.4 s
-displacement at once, not only through the 0.1 s recurrence. A departure from the paper's
-Incremental Fusion: with it the model fits its own training samples' motion better (median
-per-cell 3 s error 0.47 -> 0.39 of the displacement) and held-out forecasts improved on every
-set and seed (README "Training recipe", session 8); ``direct_offsets = false`` is the paper's.
-``motion_prior`` (session 9; with ``motion_prior_pool``, in every config): the future motion
-channels are the head's output *plus* a constant-velocity forecast, v * 0.5 t s at step t, with
-v the velocity measured from the offsets into the current view, -current_offset[k] /
-(t_current - t_k) over the sweeps whose index map hit, averaged over every hit of the cell's
-row segment (``measured_velocity``; a sweep implying more than ``motion_prior_max_mps`` = 40 m/s
-is another surface and is ignored). Measured and not kept: per-cell velocities (a cell
-without a hit taking its segment's), a learned per-step gate sigmoid(g(y)) on the prior
-(``motion_prior_gate``), dropping sweeps that disagree with the cell's median
-(``motion_prior_agree_mps``). The offsets are in each cell's ray frame,
-as the motion channels, so a radial mover's measured velocity is exact (on data seed 0's
-mini_val trucks the measured radial offset is 1.01 of the true motion, median error 0.06 m);
-the offsets cannot see motion across the ray beyond a cell's width (the index map pairs cells
-of one direction). Session 10 (``motion_prior_estimator = "track"``,
-``motion_prior_track_agree_mps = 2``, in every config): the radial velocity is the segment's
-*median* over its hits (a few cells paired with the background behind an edge pulled the mean: a
-vehicle 37 m away on data seed 1's mini_val measured 15.1 m/s by the mean, 16.8-17.1 by each
-sweep's median, true 16.8), and the tangential one comes from tracking the segment: its centroid
-now minus the centroid of the past sweep's row segment that each hit pairs with, both in the
-current frame, over the time between (``tracked_velocity``), kept where that track's radial
-velocity agrees with the offsets' within 2 m/s (a centroid that moved because the visible part
-changed moves along the ray too). On the held-out scenes this recovered a third of the
-tangential velocity the offsets miss (data seed 1's mini_val movers: mean error 3.48 -> 2.42
-m/s, their mean |tangential| 3.51; the agreement check halves the tracked error on static
-objects, 0.77 -> 0.41 m/s); trained on data seeds 1 and 2 it forecast better on every held-out
-set and seed (data seed 1's mini_val at 1 s: 0.31-0.35 -> 0.24-0.25x zero motion), trained on
-data seed 0 it detected less (mini_val AP_0.5 mean 0.55 -> 0.46; README, session 10).
-Session 9's prior, before this: without it the model under-predicted the held-out trucks' speed with the offsets in its input (every cell with
-both hits: median 0.67 of the true 3 s displacement, 0.93 on the training scenes), and a
-linear path from the same offsets into the motion channels (``motion_skip``, off) did not
-change that (0.66). A departure from the paper, whose head learns the whole trajectory.
-Training (rvmodel.loss): L_cls + 0.3 L_reg (the paper's 1 + 1 left the classifier
-under-trained: cell recall 0.2 on cars at p >= 0.5), disentangled corners, alpha_t = 0.3 (``data.crop_jitter_deg`` exists
-but is off: it cost held-out AP on the ablation's scenes). Short runs (train-tiny) keep the
-learning rate constant and evaluate the Polyak average of the weights (``train.ema_decay``)
-instead of the paper's decay, which froze the box regression (README, "Training recipe"), at
-batch 4 (session 8: batch 2 forecast and detected less on every held-out set).
+Heads and options (departures from the paper; the evidence for each is in docs/training.md):
+* Box head: the motion channels of step t are its output times ``motion_scale_m * t``
+  (metres), so a 3 s forecast of tens of metres is an output of order one that starts at zero
+  motion. The scale head reads detached features and starts at a prior of
+  ``t * motion_scale_m / 2`` m (1 m at t = 0), so that learning sigma never steers the backbone.
+* ``input_height`` (off in every config: it lowered held-out AP) adds LaserNet's height
+  channel z = r sin(phi).
+* Row-segment context (rvmodel.segments; ``segment_inputs`` / ``segment_pool``, on in every
+  config): each sweep's input gains six channels, the ray-frame offsets from the cell to the
+  mean, first and last point of its run of the laser row, and the heads read the backbone
+  features concatenated with their mean over the cell's run (one residual block), so a small
+  network sees where an object's visible face ends at any width. It helps together with
+  ``loss.regression_weight = 0.3``, not without it.
+* Surface components (``component_inputs``, ``component_pool``, off): row segments joined
+  across steep rows, eight geometry channels per sweep or the pooling group; and ``anchor``
+  ("segment" / "component", default "cell"): the t = 0 centre offset as a residual from the
+  run's or component's mean point. Both measured worse or inside the seed spread.
+* ``heading_frame`` / ``motion_frame`` ("ray" default, or "sensor"): the box head predicts yaw
+  (every step) and future motion in the current sensor's axes, turned into the ray-relative
+  encoding by ``sensor_to_ray`` (the t = 0 centre offset stays ray-relative; loss and decode
+  unchanged). In the ray frame a heading that is constant in the sensor's axes (traffic along
+  the ego's road) is a function of the cell's column. ``heading_frame = "sensor"`` is in every
+  config; ``motion_frame`` stays "ray".
+* ``direct_offsets`` (Incremental Fusion only, in every config): the fused image h_{K-1} is
+  concatenated with [hit, current_offset[k]] of every past sweep k (4 (K-1) channels, the
+  displacements Late Fusion gathers), so the backbone sees a moving object's 0.1-0.4 s
+  displacement at once, not only through the 0.1 s recurrence. ``direct_offsets = false`` is
+  the paper's Incremental Fusion.
+* ``motion_prior`` (with ``motion_prior_pool``, in every config): the future motion channels
+  are the head's output *plus* a constant-velocity forecast, v * 0.5 t s at step t, with v the
+  velocity measured from the cache. ``motion_prior_estimator`` picks how:
+  "mean" (``measured_velocity``): -current_offset[k] / (t_current - t_k) over the sweeps whose
+  index map hit, averaged over every hit of the cell's row segment (a sweep implying more than
+  ``motion_prior_max_mps`` = 40 m/s is another surface and is ignored); "median": the same,
+  the segment's median; "track" (every config, with ``motion_prior_track_agree_mps = 2``): the
+  radial velocity is the segment's median, and the tangential one comes from tracking the
+  segment (``tracked_velocity``): its centroid now minus the centroid of the past sweep's row
+  segment that each hit pairs with, both in the current frame, over the time between, kept
+  where that track's radial velocity agrees with the offsets' within 2 m/s (a centroid that
+  moved because the visible part changed moves along the ray too). The offsets are in each
+  cell's ray frame, as the motion channels, so radial motion is measured exactly; the index
+  map pairs cells of one direction, so motion across the ray is seen only by the track.
+  Options measured and left off: ``motion_prior_gate`` (a learned per-step sigmoid on the
+  prior), ``motion_prior_agree_mps`` (dropping sweeps that disagree with the cell's median),
+  ``motion_skip`` (a linear path from the offsets into the motion channels). A departure from
+  the paper, whose head learns the whole trajectory.
+Training (rvmodel.loss): L_cls + 0.3 L_reg (the paper: L_cls + L_reg), disentangled corners,
+alpha_t = 0.3 (the paper: 4); ``data.crop_jitter_deg`` exists but is off. Short runs
+(train-tiny) keep the learning rate constant and evaluate the Polyak average of the weights
+(``train.ema_decay``) instead of the paper's decay, at batch 4.
 
 Notation: B: batch, K: sweeps, C_in = 7 input channels (6 features + valid; 8 with
 ``input_height``), H x W: range image, D: encoder channels, S: scales.
@@ -503,7 +482,7 @@ class RVFuseNet(nn.Module):
 
         The future scales learn from features trained by the other heads but send no
         gradient into them: early in training, when a 3 s forecast is tens of metres off, the
-        scale gradient would otherwise steer the backbone (rvmodel.loss, README).
+        scale gradient would otherwise steer the backbone (rvmodel.loss, docs/training.md).
         """
         return self.sigma_head(y.detach()) + self.log_sigma_prior.to(y.dtype)
 

@@ -8,9 +8,9 @@ segment starts at column j when cell j or j - 1 is empty or when the BEV distanc
 their points exceeds max(``min_gap_m``, ``gap_fraction`` * range). Per-cell box regression
 needs the object's extent (where its ends are, how long its visible face is), which a small
 convolutional network sees only within its receptive field; a segment gives every cell its
-run's ends and mean at any width (README "Training recipe", session 5).
+run's ends and mean at any width (docs/training.md).
 
-Surface components (session 6) join row segments across rows: two vertically adjacent
+Surface components join row segments across rows: two vertically adjacent
 cells are linked when their points are close in the ground plane *and* the surface between
 them is steep (BEV distance <= max(``min_vertical_m``, ``steepness`` * |dz|), and within the
 row gap limit), so a vehicle's side or back is one component while the ground, whose rings

@@ -15,7 +15,7 @@ c_t = c_0 + R(theta_i) (dx_t, dy_t), yaw_t = theta_i + atan2(sin, cos) / 2, (l, 
 Future centres are displacements from the object's own t = 0 centre, not offsets from the
 cell: a future channel is zero for a standing object whatever the cell, and an error of the
 t = 0 centre is not counted again at every future step (a departure from a per-step
-cell-relative encoding, measured in the README's objective table). The doubled angle (paper, Sec.
+cell-relative encoding, measured: docs/training.md). The doubled angle (paper, Sec.
 III-E) makes the heading ambiguous by pi, which a box does not see (the loss matches
 corners up to that flip). Predicted ``log_sigma[..., t, a]`` is the log of the Laplace
 scale b (mean absolute deviation, metres) of every corner along-track (a = 0) and

@@ -73,23 +73,13 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
                  num_pictures=0).metrics["mean"]
     got = {"ap": m["ap"], "l2_m": m["l2_m"], "zero_motion_m": m["l2_zero_motion_m"]}
     print("memorised:", got)  # in the log of every run (pytest -s or -rP), not only on failure
-    # The issue asks AP_0.7 >= 0.9 and L2 at 3 s <= 0.5 m. Session 5's recipe (row-segment
-    # context, regression_weight 0.3, decode min_cells 2 and score_scale_m 1) measured AP_0.7
-    # 0.84 = AP_0.5, L2 0.28 m (100 s CPU on a loaded machine): 16 of the 19 objects, every one
-    # with >= 4 cells; the 3 with 1-3 cells in the crop are never classified (with
-    # regression_weight 0.1 and no segments all 19: AP_0.7 1.00, but held out it forecasts no
-    # better than standing still). Session 4's recipe: 0.67 / 0.72 / 0.32 m (README: Training
-    # recipe). The paper's objective as first written (alpha_t = 4, plain KL) reached AP_0.7
-    # 0.02 after 600 steps (issue 14). Session 7: 400 steps (was 450) keep AP_0.7 0.84 with
-    # the face refinement, L2 at 3 s 0.35 m, in 52 s on one quiet core (the issue: < 60 s).
-    # Session 8's recipe (batch 4, direct offsets, sensor-frame heading): 200 steps (every
-    # step sees all four samples) reach AP_0.7 0.92, AP_0.5 1.00, L2 at 3 s 0.42 m, so the
-    # guard asserts the issue's 0.9; 76.6 s on one quiet core of that machine (over the 60 s).
-    # Session 9 (the fused corner KL of rvmodel.loss; one core, a training job on the other):
-    # 200 steps AP_0.7 0.92, L2 at 3 s 0.48 m (39-45 s), too close to the 0.5 m for other CPUs'
-    # rounding; 250 steps AP_0.7 1.00, L2 0.33 m (57 s). With the recipe's motion prior
-    # (pooled) 200 steps reach AP_0.7 0.95 but L2 0.81 m, 300 steps 0.89 / 0.57 m (71 s): the
-    # guard leaves the prior out; the prior's own tests are in test_model.
+    # The guard asks AP_0.7 >= 0.9 and L2 at 3 s <= 0.5 m. Measured 2026-12-24 (commit a2f5479,
+    # one core, a training job on the other): 250 steps reach AP_0.7 1.00 and L2 at 3 s 0.33 m
+    # in 57 s; 200 steps reach AP_0.7 0.92 and 0.48 m, too close to the 0.5 m for other CPUs'
+    # rounding. With the recipe's motion prior 200 steps reach AP_0.7 0.95 but L2 0.81 m
+    # (300 steps: 0.89 / 0.57 m), so the guard leaves the prior out; the prior's own tests are in
+    # test_model. The paper's loss weights with a plain corner KL (alpha_t = 4, no
+    # disentangling) reached AP_0.7 0.02 after 600 steps.
     assert m["ap"]["0.7"] >= MIN_AP_07, got
     assert m["l2_m"]["3"] is not None, got
     assert m["l2_m"]["3"] <= MAX_L2_3S_M, got
