@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 
-from tqdm import tqdm
-
 from pipelines.commands.args import non_negative_int, positive_float, positive_int
+from pipelines.progress import Progress
 from rvdata.errors import ConfigError
 from rvdata.synth import generate_nuscenes
 
@@ -32,11 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 def _run(args: argparse.Namespace) -> int:
     if args.fmt.startswith("mcap-"):
         return _run_mcap(args)
-    with tqdm(total=args.scenes, unit="scene", desc="synth", disable=None) as bar:
+    with Progress(args.scenes, unit="scene", desc="synth") as bar:
         summary = generate_nuscenes(
             args.out, scenes=args.scenes, seconds=args.seconds, seed=args.seed, sensor=args.sensor,
             version=args.version, write_points=not args.metadata_only,
-            progress=lambda done, total: bar.update(done - bar.n),
+            progress=lambda done, total: bar.set(done),
         )
     log.info(
         "wrote %s (%s): %d scenes, %d sweeps, %d keyframes, %d annotations, %d instances; max ego speed %s m/s",
