@@ -45,6 +45,14 @@ def spec_vector() -> dict[str, str]:
     return dict(re.findall(r"`([A-Za-z0-9_.-]+)`: `([0-9a-f]{32})`", line))
 
 
+def spec_inline_vector() -> str:
+    """The SPEC's test vector without files: code that builds one stored sample and its row
+    and asserts the hash SPEC.md states."""
+    text = SPEC.read_text()
+    section = text[text.index("**Test vector without files**"):]
+    return textwrap.dedent(re.search(r"```python\n(.*?)```", section, re.S).group(1))
+
+
 def write_vector_cache(url: str) -> list[Any]:
     from rvdata.cache import PartWriter, write_cache_metadata, write_manifest
     from rvdata.derive import OPTIONAL_STORED_KEYS
@@ -90,6 +98,31 @@ def test_spec_pseudo_code_reproduces_the_vector_and_the_markers(root):
     for part, marker in _markers(root).items():
         got = scope["content_hash"](str(root), marker["group"])
         assert got == vector[part] == marker["content_hash"], part
+
+
+def test_spec_inline_vector_is_the_writers_hash(tmp_path):
+    """The vector SPEC.md gives without files: its code asserts the stated hash with the SPEC's
+    hash_samples, and rvdata's writer gives that hash for the same sample and row; one changed
+    value (the box id) changes it."""
+    from rvdata.cache import PartWriter, write_cache_metadata
+    from rvdata.derive import derive_sample
+    from rvdata.sensors import SensorSpec
+
+    scope: dict[str, Any] = {}
+    exec(compile(spec_hash_code(), "SPEC.md content_hash", "exec"), scope)
+    exec(compile(spec_inline_vector(), "SPEC.md test vector", "exec"), scope)  # asserts the hash
+    stated = re.search(r'== "([0-9a-f]{32})"', spec_inline_vector()).group(1)
+    stored, row = scope["stored"], scope["row"]
+    sensor = SensorSpec(name="vector", elevations_deg=(0.0,), width=2)
+    url = str(tmp_path / "cache")
+    write_cache_metadata(url, config={"num_sweeps": 2, "class_map": {"vehicle": ["vehicle.car"]}},
+                         sensor=sensor, source="nuscenes", build_id="vector")
+    with PartWriter(url, row["part"], sensor=sensor, samples_per_shard=1) as w:
+        sample = {k: np.array(v, copy=True) for k, v in derive_sample(dict(stored)).items()}
+        w.append(sample, {k: v for k, v in row.items() if k not in ("num_objects", "part", "row")})
+        assert w.commit().content_hash == stated
+    other = dict(stored, box_id=np.array(["car-e"], object))
+    assert scope["hash_samples"]([(other, row)]) != stated
 
 
 def test_the_2_0_and_3_0_vectors_read_as_the_same_samples_bit_for_bit():
