@@ -3,7 +3,9 @@
 Steps of ``build_cache`` (every source: nuScenes here, MCAP through the same function):
 
 1. Check the output: a new cache, or an existing one built with the same resolved config
-   (anything else is a ConfigError, exit 2, unless ``force`` rebuilds it from scratch).
+   (anything else is a ConfigError, exit 2, unless ``force`` rebuilds it from scratch). A
+   cache without a committed part (a build whose every scene failed) binds no config: it is
+   replaced.
 2. Plan on the driver (the only step that loads the devkit); per-scene planning failures
    are reported, not raised.
 3. Write ``rvcache.json`` (before any part, so a rerun can check the config).
@@ -181,6 +183,13 @@ def _build_leased(
         if options.force:
             logger.warning("--force: removing the existing cache at %s", url)
             with storage_errors("(removing) the old cache", url):
+                remove_cache(url, storage)
+            state = CacheState(has_metadata=False, stored_config=None, committed={})
+        elif not state.committed and not state.damaged:
+            # A build whose every scene failed left a config and no part: it binds nothing,
+            # so a rebuild (with this config or another) starts afresh.
+            logger.info("%s holds no committed part: its rvcache.json is replaced", url)
+            with storage_errors("(removing) the empty cache", url):
                 remove_cache(url, storage)
             state = CacheState(has_metadata=False, stored_config=None, committed={})
         else:

@@ -28,6 +28,7 @@ from rvdata.sources.mcap import (
     plan_mcap,
     read_mcap_sweep,
 )
+from rvdata.sources.mcap_config import parse_pose
 
 
 def _detect(files: list[str]) -> Flavour:
@@ -49,6 +50,12 @@ def build_mcap(
     flavour: Flavour | None = None,
     split: str | None = None,
     slice_s: float | None = None,
+    lidar_topic: str | None = None,
+    lidar_frame: str | None = None,
+    map_frame: str | None = None,
+    pose_topic: str | None = None,
+    static_pose: str | None = None,
+    num_sweeps: int | None = None,
     config_path: str | Path | None = None,
     seed: int | None = None,
     augmentations: int | None = None,
@@ -62,7 +69,11 @@ def build_mcap(
 ) -> BuildReport:
     """Build a cache from MCAP files / directories of them (what `rvdata build mcap` runs).
 
-    The [mcap] table (after --slice-s) is part of the cache's identity (rvcache.json
+    The flags override the config file: ``lidar_topic`` / ``lidar_frame`` / ``map_frame`` /
+    ``pose_topic`` the [mcap] keys of those names, ``static_pose`` ("identity", or
+    "x,y,z,qw,qx,qy,qz", or 16 numbers of a row-major 4x4; rvdata.sources.mcap_config.
+    parse_pose) [mcap] static_pose, ``num_sweeps`` [build] num_sweeps. The [mcap] table
+    (after the flags) is part of the cache's identity (rvcache.json
     ``config.source_config``): a rerun with other topics, fields or slices is refused."""
     options = BuildOptions(out=out, engine=engine, workers=workers, ray_address=ray_address,
                            append=append, force=force, quiet=quiet, break_lease=break_lease)
@@ -74,11 +85,20 @@ def build_mcap(
             flavour = _detect(files)
         config_path = CONFIG_DIR / f"mcap-{flavour}.toml"
     config = resolve_config(config_path, seed=seed, augmentations=augmentations)
+    if num_sweeps is not None:
+        config = replace(config, num_sweeps=num_sweeps)
     source = McapSourceConfig.from_toml(config_path)
     if slice_s is not None:
         if not slice_s >= 0:
             raise ConfigError(f"--slice-s: expected seconds >= 0, got {slice_s}")
         source = replace(source, slice_s=slice_s)
+    flags = {"lidar_topic": lidar_topic, "lidar_frame": lidar_frame, "map_frame": map_frame,
+             "pose_topic": pose_topic}
+    changes: dict[str, object] = {k: v for k, v in flags.items() if v is not None}
+    if static_pose is not None:
+        changes["static_pose"] = parse_pose(static_pose)
+    if changes:
+        source = replace(source, **changes)  # type: ignore[arg-type]
     if flavour is not None and source.flavour != flavour:
         raise ConfigError(f"{config_path}: [mcap] flavour is {source.flavour!r}, --flavour {flavour!r}")
 

@@ -219,7 +219,7 @@ def _write_part(task: PartTask, stats: Any, counts: dict[str, int], native: dict
             counts["samples"] += 1
         _check_driver()
         if counts["samples"] == 0:  # never commit a scene empty: a rerun would skip it
-            raise _no_samples_error(task.plan, stats)
+            raise _no_samples_error(task.plan, stats, config)
         if native is not None:
             native.update(builder.stats.native_counters())
         return writer.commit()
@@ -228,8 +228,14 @@ def _write_part(task: PartTask, stats: Any, counts: dict[str, int], native: dict
         raise
 
 
-def _no_samples_error(plan: ScenePlan, stats: Any) -> InputError:
-    """The InputError of a scene that yields no sample (nothing of it is committed)."""
+def _no_samples_error(plan: ScenePlan, stats: Any, config: Any = None) -> InputError:
+    """The InputError of a scene that yields no sample (nothing of it is committed): a scene
+    too short for K says so (rvdata.frames.too_short)."""
+    from rvdata.frames import too_short
+
+    short = too_short(plan, config) if config is not None else None
+    if short is not None:
+        return InputError(f"{short}; nothing was committed", path=bad_path(plan), scene=plan.scene)
     bad = dict(plan.bad_sweeps)
     first = f"; e.g. sweep {min(bad)}: {bad[min(bad)]}" if bad else ""
     counters = _stats_dict(stats)

@@ -4,6 +4,8 @@
         --out CACHE [--config pipelines/configs/nuscenes.toml] [--augmentations N] [--seed S]
         [--workers N] [--engine local|ray] [--ray-address ADDR] [--append] [--force] [--quiet]
     rvdata build mcap --input FILE_OR_DIR... [--flavour foxglove|ros2] [--split NAME]
+        [--lidar-topic T] [--lidar-frame F] [--map-frame F] [--num-sweeps K]
+        [--pose-topic T | --static-pose [POSE]]
         --out CACHE [--config pipelines/configs/mcap-<flavour>.toml] [...the same options]
 
 Exit codes: 0 every scene converted, 1 some scenes failed (see CACHE/build_report.json) or
@@ -91,6 +93,21 @@ def _add_mcap(sources: argparse._SubParsersAction) -> None:  # type: ignore[type
                    help="manifest split of every scene (default: the file's metadata, else [mcap] split)")
     p.add_argument("--slice-s", type=non_negative_float, default=None, metavar="SECONDS",
                    help="cut long logs into scenes of this many seconds (default: [mcap] slice_s)")
+    p.add_argument("--lidar-topic", default=None, metavar="TOPIC",
+                   help="the point cloud topic (default: [mcap] lidar_topic; `rvdata probe LOG`)")
+    p.add_argument("--lidar-frame", default=None, metavar="FRAME",
+                   help="the clouds' frame id (default: [mcap] lidar_frame)")
+    p.add_argument("--map-frame", default=None, metavar="FRAME",
+                   help="the fixed frame poses are in (default: [mcap] map_frame)")
+    poses = p.add_mutually_exclusive_group()
+    poses.add_argument("--pose-topic", default=None, metavar="TOPIC",
+                       help="nav_msgs/msg/Odometry or geometry_msgs/msg/PoseStamped poses "
+                            "besides /tf (default: [mcap] pose_topic)")
+    poses.add_argument("--static-pose", nargs="?", const="identity", default=None, metavar="POSE",
+                       help="a sensor standing still: 'identity' (no value) or x,y,z,qw,qx,qy,qz "
+                            "or 16 numbers of a row-major 4x4 map_SE3_lidar")
+    p.add_argument("--num-sweeps", type=_positive_int, default=None, metavar="K",
+                   help="sweeps per frame (default: [build] num_sweeps)")
     add_build_arguments(p, default_config="mcap-<flavour>.toml")
     p.set_defaults(func=_run_mcap)
 
@@ -100,6 +117,8 @@ def _run_mcap(args: argparse.Namespace) -> int:
 
     report = build_mcap(
         args.input, out=args.out, flavour=args.flavour, split=args.split, slice_s=args.slice_s,
+        lidar_topic=args.lidar_topic, lidar_frame=args.lidar_frame, map_frame=args.map_frame,
+        pose_topic=args.pose_topic, static_pose=args.static_pose, num_sweeps=args.num_sweeps,
         config_path=args.config, seed=args.seed, augmentations=args.augmentations,
         engine=args.engine, workers=args.workers, ray_address=args.ray_address,
         append=args.append, force=args.force, quiet=args.quiet, break_lease=args.break_lease,

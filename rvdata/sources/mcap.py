@@ -11,10 +11,13 @@ build can convert in parallel and resume one by one). ``plan_mcap`` (driver) rea
   ns (str),
   ``sweep_paths`` = the file, ``sweep_locator`` = the chunk offset/length and the offset of
   each message inside its decompressed chunk, plus the schema to decode it with;
-* poses: the /tf (and static) transforms are decoded (small) and chained at each sweep's
-  time: ``global_SE3_sensor = map_SE3_lidar`` (rvdata.sources.mcap_tf: lerp + slerp
+* poses: the /tf (and static) transforms, and the messages of ``pose_topic`` (Odometry /
+  PoseStamped: edges frame_id -> pose_frame), are decoded (small) and chained at each
+  sweep's time: ``global_SE3_sensor = map_SE3_lidar`` (rvdata.sources.mcap_tf: lerp + slerp
   between neighbours, extrapolation only within ``max_extrapolation_s``). A sweep without
-  a pose goes to ``bad_sweeps`` with a reason naming file, topic and time, pose NaN;
+  a pose goes to ``bad_sweeps`` with a reason naming file, topic and time, pose NaN.
+  ``static_pose`` (a sensor standing still) replaces all of them with one static edge
+  map -> lidar. A log with no pose source at all fails with one line naming the options;
 * annotations (optional): SceneUpdate cube entities / MarkerArray CUBE markers, one Track
   per entity id (``track_id``), category from the metadata key (Foxglove) or the marker
   namespace (ROS 2), mapped through ``category_map``; boxes not in the map frame are
@@ -56,6 +59,7 @@ from rvdata.sources.mcap_config import Flavour, McapSourceConfig, mcap_inputs, s
 from rvdata.sources.mcap_decode import (
     BOX_SCHEMAS,
     POINTCLOUD_SCHEMAS,
+    POSE_SCHEMAS,
     TF_SCHEMAS,
     BoxSample,
     DecodeError,
@@ -64,6 +68,7 @@ from rvdata.sources.mcap_decode import (
     boxes_from,
     decoder_for,
     points_from_cloud,
+    poses_from,
     stamp_reader_for,
     transforms_from,
 )
@@ -234,7 +239,7 @@ def _read_topics(index: McapIndex, topics: dict[str, str],
             ch = index.channels[cid]
             schema = index.schemas.get(ch.schema_id)
             topic = ch.topic
-            known = TF_SCHEMAS if by_channel[cid] != "boxes" else BOX_SCHEMAS
+            known = {"boxes": BOX_SCHEMAS, "pose": POSE_SCHEMAS}.get(by_channel[cid], TF_SCHEMAS)
             sel = entries.log_times_ns[entries.channel_ids == cid]
             first = time_str(int(sel[0])) if len(sel) else "no message"
             if schema is None or schema.name not in known:
@@ -339,8 +344,13 @@ def plan_mcap_file(path: str, config: McapSourceConfig, *, split: str | None = N
         raise index.error(f"the message indexes list {len(sweeps.log_times_ns)} messages, the "
                           f"summary statistics {counted} (from {time_str(int(sweeps.log_times_ns[0]))}); "
                           "reindex the file with `mcap recover`")
-    roles = {"tf": config.tf_topic, "static": config.tf_static_topic,
-             "boxes": config.annotation_topic}
+    static = config.static_SE3()
+    roles = {"tf": config.tf_topic if static is None else "",
+             "static": config.tf_static_topic if static is None else "",
+             "pose": config.pose_topic, "boxes": config.annotation_topic}
+    if config.pose_topic and not index.channel_ids(config.pose_topic):
+        raise index.error(f"pose topic {config.pose_topic} is not in the log; pose topics: "
+                          f"{_pose_topics(index) or 'none'}")
     stamp_reader = None
     if config.time_source == "header_stamp":
         try:
@@ -357,20 +367,7 @@ def plan_mcap_file(path: str, config: McapSourceConfig, *, split: str | None = N
         sweeps = IndexEntries(sensor_ns[order], sweeps.channel_ids[order],
                               sweeps.chunk_indices[order], sweeps.offsets[order])
         log_ns = log_ns[order]
-    samples: dict[str, list[TransformSample]] = {"tf": [], "static": []}
-    for role in ("tf", "static"):
-        for t_ns, msg, sname in msgs.get(role, []):
-            for s in transforms_from(msg, sname):
-                samples[role].append(s if s.stamp_ns else TransformSample(
-                    s.parent, s.child, t_ns, s.translation_m, s.rotation_wxyz))
-    if not samples["tf"] and not samples["static"]:
-        raise index.error(f"no transforms: topic {config.tf_topic} has no messages "
-                          f"(needed for {config.map_frame} -> {config.lidar_frame})",
-                          topic=config.tf_topic)
-    try:
-        tree = TfTree(samples["tf"], samples["static"])
-    except ValueError as e:
-        raise index.error(str(e), topic=config.tf_topic) from None
+    tree = _pose_tree(index, config, msgs, static)
 
     times_ns = sweeps.log_times_ns
     try:
@@ -435,6 +432,51 @@ def plan_mcap_file(path: str, config: McapSourceConfig, *, split: str | None = N
         },
         bad_sweeps=bad,
     )
+
+
+def _pose_topics(index: McapIndex) -> list[str]:
+    return sorted(t for t, sname in index.topics().items() if sname in POSE_SCHEMAS)
+
+
+def _pose_tree(index: McapIndex, config: McapSourceConfig,
+               msgs: dict[str, list[tuple[int, Any, str]]], static: NDArray[np.float64] | None
+               ) -> TfTree:
+    """The transform tree: /tf, /tf_static and the pose topic's edges, or the static pose."""
+    if static is not None:
+        q = matrix_to_quat(static[:3, :3])
+        edge = TransformSample(config.map_frame, config.lidar_frame, 0,
+                               tuple(float(v) for v in static[:3, 3]),  # type: ignore[arg-type]
+                               tuple(float(v) for v in q))  # type: ignore[arg-type]
+        return TfTree([], [edge])
+    samples: dict[str, list[TransformSample]] = {"tf": [], "static": []}
+    for role in ("tf", "static", "pose"):
+        for t_ns, msg, sname in msgs.get(role, []):
+            try:
+                got = (transforms_from(msg, sname) if role != "pose" else
+                       poses_from(msg, sname, config.pose_frame or (
+                           "" if sname == "nav_msgs/msg/Odometry" else config.lidar_frame)))
+            except DecodeError as e:
+                raise index.error(f"message at {time_str(t_ns)}: {e}",
+                                  topic=config.pose_topic if role == "pose" else None) from None
+            for s in got:
+                samples["static" if role == "static" else "tf"].append(
+                    s if s.stamp_ns else TransformSample(s.parent, s.child, t_ns,
+                                                         s.translation_m, s.rotation_wxyz))
+    if not samples["tf"] and not samples["static"]:
+        if config.pose_topic:
+            raise index.error(f"no poses: pose topic {config.pose_topic} and {config.tf_topic} "
+                              "have no messages", topic=config.pose_topic)
+        others = _pose_topics(index)
+        hint = (f"pass --pose-topic ({', '.join(others)} in this log holds poses) or "
+                if others else "pass --pose-topic TOPIC (nav_msgs/msg/Odometry or "
+                "geometry_msgs/msg/PoseStamped) or ")
+        raise index.error(f"no poses: topic {config.tf_topic} has no messages (needed for "
+                          f"{config.map_frame} -> {config.lidar_frame}); {hint}--static-pose "
+                          "for a sensor standing still", topic=config.tf_topic)
+    try:
+        return TfTree(samples["tf"], samples["static"])
+    except ValueError as e:
+        raise index.error(str(e), topic=config.tf_topic) from None
 
 
 _CHUNKS = ChunkCache()

@@ -8,6 +8,8 @@ ros2msg text), never from compiled-in classes, so a file is read the way it was 
   type in the message (endianness, row padding and point stride included); an unknown
   layout is an error, never a guess.
 * ``transforms_from``: ``foxglove.FrameTransform(s)`` / ``tf2_msgs/msg/TFMessage``.
+* ``poses_from``: ``nav_msgs/msg/Odometry``, ``geometry_msgs/msg/PoseStamped`` (and
+  PoseWithCovarianceStamped), ``foxglove.PoseInFrame`` as transforms frame -> child.
 * ``boxes_from``: ``foxglove.SceneUpdate`` cube entities / ``visualization_msgs/msg/
   MarkerArray`` CUBE markers, sizes as (l, w, h) = (size.x, size.y, size.z).
 
@@ -32,6 +34,8 @@ from rvdata.geometry import quat_to_matrix
 POINTCLOUD_SCHEMAS = {"foxglove.PointCloud": "foxglove", "sensor_msgs/msg/PointCloud2": "ros2"}
 TF_SCHEMAS = {"foxglove.FrameTransform", "foxglove.FrameTransforms", "tf2_msgs/msg/TFMessage"}
 BOX_SCHEMAS = {"foxglove.SceneUpdate", "visualization_msgs/msg/MarkerArray"}
+POSE_SCHEMAS = {"nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
+                "geometry_msgs/msg/PoseWithCovarianceStamped", "foxglove.PoseInFrame"}
 
 # Numeric type codes -> numpy kinds. They differ between the two families.
 _FOXGLOVE_TYPES = {1: "u1", 2: "i1", 3: "u2", 4: "i2", 5: "u4", 6: "i4", 7: "f4", 8: "f8"}
@@ -343,6 +347,25 @@ def transforms_from(msg: Any, schema_name: str) -> list[TransformSample]:
         out.append(TransformSample(str(ft.parent_frame_id), str(ft.child_frame_id), stamp,
                                    (t.x, t.y, t.z), (r.w, r.x, r.y, r.z)))
     return out
+
+
+def poses_from(msg: Any, schema_name: str, child: str) -> list[TransformSample]:
+    """One pose message as a transform header.frame_id -> child (Odometry: its own
+    child_frame_id when ``child`` is "")."""
+    if schema_name == "foxglove.PoseInFrame":
+        stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else 0
+        parent, pose = str(msg.frame_id), msg.pose
+    elif schema_name in POSE_SCHEMAS:
+        stamp, parent = _stamp_ns(msg.header.stamp), str(msg.header.frame_id)
+        pose = msg.pose.pose if schema_name != "geometry_msgs/msg/PoseStamped" else msg.pose
+        if schema_name == "nav_msgs/msg/Odometry" and not child:
+            child = str(msg.child_frame_id)
+    else:
+        raise DecodeError(f"unknown pose schema {schema_name!r} (known: {sorted(POSE_SCHEMAS)})")
+    if not parent or not child:
+        raise DecodeError(f"pose message without a frame (frame_id {parent!r}, child {child!r})")
+    p, q = pose.position, pose.orientation
+    return [TransformSample(parent, child, stamp, (p.x, p.y, p.z), (q.w, q.x, q.y, q.z))]
 
 
 @dataclass(frozen=True)
