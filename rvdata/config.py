@@ -7,12 +7,12 @@ content lives here.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from rvdata.errors import ConfigError
-from rvdata.sensors import SensorSpec, sensor_profile
+from rvdata.sensors import SENSOR_FILE_SUFFIXES, SensorSpec, resolve_sensor
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -90,6 +90,12 @@ class AugmentationConfig:
 
 @dataclass(frozen=True)
 class BuildConfig:
+    """``sensor``: a built-in profile name or a profile / vendor calibration file
+    (rvdata.sensors.resolve_sensor), read once: ``sensor_spec`` is the spec it named then,
+    and travels with the config (to workers, into rvcache.json) so no worker reads the file.
+    ``native_min_kept_fraction``: a sweep whose native image keeps less of its points at or
+    beyond min range fails its scene."""
+
     sensor: str = "hdl32"
     num_sweeps: int = 5  # K
     frame_rate_hz: float = 10.0
@@ -104,9 +110,19 @@ class BuildConfig:
     class_map: ClassMap = field(default_factory=ClassMap)
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
     storage: dict[str, Any] = field(default_factory=dict)  # fsspec storage options
+    native_min_kept_fraction: float = 0.95
+    resolved_sensor: SensorSpec | None = field(default=None, repr=False)  # None: read `sensor`
 
     def __post_init__(self) -> None:
-        sensor_profile(self.sensor)  # raises ConfigError for unknown names
+        if not isinstance(self.sensor, str) or not self.sensor:
+            raise ConfigError(f"sensor: expected a profile name or file, got {self.sensor!r}")
+        if self.resolved_sensor is None:
+            object.__setattr__(self, "resolved_sensor", resolve_sensor(self.sensor))
+        elif not isinstance(self.resolved_sensor, SensorSpec):
+            raise ConfigError("resolved_sensor: expected a SensorSpec")
+        f = self.native_min_kept_fraction
+        if isinstance(f, bool) or not isinstance(f, int | float) or not 0 <= f <= 1:
+            raise ConfigError(f"native_min_kept_fraction: expected a number in [0, 1], got {f!r}")
         if self.num_sweeps < 2:
             raise ConfigError(f"num_sweeps: expected >= 2, got {self.num_sweeps}")
         if self.frame_rate_hz <= 0 or self.sweep_tolerance_s <= 0 or self.roi_half_size_m <= 0:
@@ -120,23 +136,32 @@ class BuildConfig:
 
     @property
     def sensor_spec(self) -> SensorSpec:
-        return sensor_profile(self.sensor)
+        return cast(SensorSpec, self.resolved_sensor)  # set in __post_init__
+
+    def with_sensor(self, sensor: str) -> BuildConfig:
+        """This config with another sensor (a name or file, read now)."""
+        return replace(self, sensor=sensor, resolved_sensor=None)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        d.pop("resolved_sensor")
         d["class_map"] = self.class_map.to_dict()
         d["sensor_spec"] = self.sensor_spec.to_dict()
         return d
 
     @staticmethod
     def from_dict(d: dict[str, Any], *, source: str = "config") -> BuildConfig:
+        """A config from its dict (a TOML [build] table, or rvcache.json's config, whose
+        ``sensor_spec`` is then the spec: the file ``sensor`` names is not read again)."""
         d = dict(d)
-        d.pop("sensor_spec", None)
-        known = {f.name for f in fields(BuildConfig)}
+        stored = d.pop("sensor_spec", None)
+        known = {f.name for f in fields(BuildConfig)} - {"resolved_sensor"}
         unknown = set(d) - known
         if unknown:
             raise ConfigError(f"{source}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
         try:
+            if stored is not None:
+                d["resolved_sensor"] = SensorSpec.from_dict(stored)
             if "class_map" in d:
                 d["class_map"] = ClassMap.from_dict(d["class_map"])
             if "augmentation" in d:
@@ -150,4 +175,10 @@ class BuildConfig:
     @staticmethod
     def from_toml(path: str | Path) -> BuildConfig:
         data = load_toml(path)
-        return BuildConfig.from_dict(data.get("build", data), source=str(path))
+        table = dict(data.get("build", data))
+        sensor = table.get("sensor")
+        if isinstance(sensor, str) and Path(sensor).suffix.lower() in SENSOR_FILE_SUFFIXES:
+            beside = Path(path).parent / sensor  # a relative profile file: beside the config first
+            if not Path(sensor).is_absolute() and beside.is_file():
+                table["sensor"] = str(beside)
+        return BuildConfig.from_dict(table, source=str(path))

@@ -68,21 +68,17 @@ class SweepImage:
 
 
 def laser_rows(points_sensor: NDArray[np.float32], spec: SensorSpec) -> NDArray[np.int64]:
-    """(N,) native row H-1-ring of each point from its ring (column 4), -1 where the ring is
-    NaN (not recorded). Raises ValueError for a finite ring that is not a whole number in
-    [0, H)."""
+    """(N,) native row of each point from its ring (column 4) by the profile's ring order
+    (``SensorSpec.ring_to_row``), -1 where the ring is NaN (not recorded). Raises ValueError
+    for a finite ring that is not a whole number in [0, H)."""
     ring = np.asarray(points_sensor[:, 4], np.float64)
-    h = spec.height
-    recorded = ~np.isnan(ring)
-    with np.errstate(invalid="ignore"):
-        bad = (ring < 0) | (ring > h - 1) | (ring != np.floor(ring))  # True for inf
-    bad &= recorded
+    rows = spec.ring_to_row(ring)
+    bad = (rows < 0) & ~np.isnan(ring)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
+        h = spec.height
         raise ValueError(f"point {i} has ring {ring[i]!r}: expected a whole number in 0..{h - 1} "
                          f"(sensor {spec.name!r} has {h} lasers) or NaN for none")
-    rows = np.full(len(ring), -1, np.int64)
-    np.subtract(h - 1, ring, out=rows, where=recorded, casting="unsafe")
     return rows
 
 

@@ -1,0 +1,174 @@
+"""Rings checked against the points: does each recorded ring sit at its row's elevation?
+
+A sweep that records its lasers (``ring``) gets its native rows from the profile's ring
+order (``SensorSpec.ring_to_row``). That is right only if the profile is the sensor's and its
+ring order the driver's. This module measures it from the points themselves, not from the
+ring -> row map: per ring, the median elevation of its far points (``r >= far_m`` from the
+beams' origin, where it is nearest to the beam's true elevation), seen from the beams'
+origin as the profile gives it (``beam_origin_m``, ``beam_origin_z_m``), against the
+elevation of the row the ring maps to. A ring agrees when the two lie within
+``tolerance_deg(row)``: the gap to the nearer neighbouring beam (never less than
+``MIN_TOLERANCE_DEG``), so a ring is refused once it sits at or past another beam's
+elevation. A full gap, not half of one: real lasers sit a fraction of a degree off their
+nominal elevation and seen from the frame origin their near points shift further (nuScenes'
+HDL-32E: up to ~0.7 deg of a 1.33 deg gap on a block of lasers). ``rings_close`` counts the
+rings within half a gap, the stricter figure the reports give.
+
+A ring beyond the profile's H, a flipped ring order (ouster-ros counts from the top, the
+velodyne driver from the bottom) or another sensor's profile fails that way: ``check_rings``
+raises one InputError line naming the sensor, the ring and both elevations. Rings with
+fewer than ``MIN_FAR_POINTS`` far points are not measured (the lowest lasers of a car-top
+sensor see the ground within a few metres only).
+
+Notation: N: points of a sweep, H: beams.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rvdata.errors import InputError
+from rvdata.sensors import SensorSpec
+
+FAR_M = 5.0  # points at least this far from the beams' origin are measured
+MIN_FAR_POINTS = 20  # a ring with fewer far points is not measured
+MIN_TOLERANCE_DEG = 0.1
+
+
+@dataclass(frozen=True)
+class RingAgreement:
+    """Per sweep: rings recorded, rings measured, and the worst ring (largest |measured -
+    profile| relative to its tolerance; -1 when none was measured). ``bad_ring`` is the
+    first disagreeing ring (-1: all agree); ``beyond`` rings recorded but beyond H."""
+
+    sensor: str
+    height: int  # the profile's H
+    rings_recorded: int
+    rings_measured: int
+    rings_agree: int
+    rings_close: int  # measured within half the gap to the nearer neighbour
+    worst_ring: int
+    worst_measured_deg: float
+    worst_profile_deg: float
+    bad_ring: int
+    bad_measured_deg: float
+    bad_profile_deg: float
+    bad_tolerance_deg: float
+    beyond: tuple[int, ...]
+
+    @property
+    def ok(self) -> bool:
+        return self.bad_ring < 0 and not self.beyond
+
+    @property
+    def worst_error_deg(self) -> float:
+        return abs(self.worst_measured_deg - self.worst_profile_deg) if self.worst_ring >= 0 else 0.0
+
+    def describe(self) -> str:
+        """One line: why the rings disagree with the profile (or that they agree)."""
+        if self.beyond:
+            r = self.beyond[0]
+            seen = ("no far points" if np.isnan(self.bad_measured_deg)
+                    else f"its far points' median elevation {self.bad_measured_deg:+.2f} deg")
+            return (f"ring {r} is beyond sensor {self.sensor!r}'s {self.height} lasers (rings 0..{self.height - 1}; "
+                    f"{seen}): the log's lasers are not this profile's")
+        if self.bad_ring >= 0:
+            return (f"ring {self.bad_ring} does not fit sensor {self.sensor!r}: its far points' median "
+                    f"elevation is {self.bad_measured_deg:+.2f} deg, the profile's row for it "
+                    f"{self.bad_profile_deg:+.2f} deg (tolerance {self.bad_tolerance_deg:.2f} deg); a wrong "
+                    "profile or ring order (ring 0 = lowest or highest)?")
+        return (f"rings agree with sensor {self.sensor!r}: {self.rings_measured} of {self.rings_recorded} measured, "
+                f"{self.rings_close} within half a beam gap, worst {self.worst_error_deg:.2f} deg off (ring {self.worst_ring})")
+
+
+def tolerance_deg(spec: SensorSpec) -> NDArray[np.float64]:
+    """(H,) the agreement tolerance of each row: the gap to its nearer neighbour."""
+    el = np.asarray(spec.elevations_deg, np.float64)
+    if len(el) == 1:
+        return np.full(1, 1.0)
+    gaps = -np.diff(el)
+    nearer = np.minimum(np.r_[gaps[0], gaps], np.r_[gaps, gaps[-1]])
+    return np.maximum(nearer, MIN_TOLERANCE_DEG)
+
+
+def ring_elevations(points_sensor: ArrayLike, rings: ArrayLike, spec: SensorSpec, *, far_m: float = FAR_M,
+                    min_points: int = MIN_FAR_POINTS) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
+    """-> (R,) rings recorded with far points, (R,) the median elevation (deg) of each
+    ring's far points seen from the beams' origin of the ring's row, (R,) their counts.
+    Rings with fewer than ``min_points`` far points are left out."""
+    p = np.asarray(points_sensor)
+    ring = np.asarray(rings, np.float64)
+    x, y, z = (np.asarray(p[:, c], np.float64) for c in range(3))
+    rows = spec.ring_to_row(ring)
+    z0 = np.asarray(spec.beam_origin_z_m, np.float64) if spec.beam_origin_z_m else None
+    if z0 is not None:
+        z = z - np.where(rows >= 0, z0[np.maximum(rows, 0)], 0.0)
+    rho = np.hypot(x, y) - spec.beam_origin_m
+    with np.errstate(invalid="ignore"):
+        far = np.isfinite(ring) & np.isfinite(rho) & np.isfinite(z) & (np.hypot(rho, z) >= far_m) & (rho > 0)
+    if not far.any():
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+    r = ring[far]
+    phi = np.degrees(np.arctan2(z[far], rho[far]))
+    order = np.lexsort((phi, r))
+    r, phi = r[order], phi[order]
+    starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+    counts = np.diff(np.r_[starts, len(r)])
+    keep = counts >= min_points
+    starts, counts = starts[keep], counts[keep]
+    lo = phi[starts + (counts - 1) // 2]
+    hi = phi[starts + counts // 2]
+    return r[starts].astype(np.int64), 0.5 * (lo + hi), counts
+
+
+def ring_agreement(spec: SensorSpec, points_sensor: ArrayLike, rings: ArrayLike, *, far_m: float = FAR_M,
+                   min_points: int = MIN_FAR_POINTS) -> RingAgreement:
+    """How one sweep's recorded rings agree with the profile (module docstring).
+    ``rings`` (N,): each point's ring as the driver numbers it, NaN where none."""
+    ring = np.asarray(rings, np.float64)
+    recorded = ring[np.isfinite(ring)]
+    uniq = np.unique(recorded)
+    whole = uniq[(uniq == np.floor(uniq))]
+    beyond = tuple(int(v) for v in whole[spec.ring_to_row(whole) < 0])
+    odd = uniq[(uniq != np.floor(uniq)) | (uniq < 0)]
+    measured_r, measured_el, _ = ring_elevations(points_sensor, ring, spec, far_m=far_m, min_points=min_points)
+    if len(odd):
+        beyond = (*beyond, *(int(np.floor(v)) for v in odd))
+    if beyond:
+        r0 = beyond[0]
+        sel = measured_r == r0
+        el = float(measured_el[sel][0]) if sel.any() else float("nan")
+        return RingAgreement(spec.name, spec.height, len(uniq), len(measured_r), 0, 0, -1, np.nan, np.nan, r0, el, np.nan,
+                             np.nan, beyond)
+    rows = spec.ring_to_row(measured_r)
+    profile = np.asarray(spec.elevations_deg, np.float64)[rows] if len(rows) else np.zeros(0)
+    tol = tolerance_deg(spec)[rows] if len(rows) else np.zeros(0)
+    err = np.abs(measured_el - profile)
+    agree = err <= tol
+    worst = int(np.argmax(err / tol)) if len(err) else -1
+    bad = np.flatnonzero(~agree)
+    b = int(bad[np.argmax(err[bad] / tol[bad])]) if bad.size else -1
+    return RingAgreement(
+        spec.name, spec.height, len(uniq), len(measured_r), int(agree.sum()), int((err <= tol / 2).sum()),
+        int(measured_r[worst]) if worst >= 0 else -1,
+        float(measured_el[worst]) if worst >= 0 else np.nan,
+        float(profile[worst]) if worst >= 0 else np.nan,
+        int(measured_r[b]) if b >= 0 else -1,
+        float(measured_el[b]) if b >= 0 else np.nan,
+        float(profile[b]) if b >= 0 else np.nan,
+        float(tol[b]) if b >= 0 else np.nan,
+        (),
+    )
+
+
+def check_rings(spec: SensorSpec, points_sensor: ArrayLike, rings: ArrayLike, *, scene: str | None,
+                source: str | None, far_m: float = FAR_M) -> RingAgreement:
+    """ring_agreement, raising one InputError line (naming the scene, the source file, the
+    sensor, the ring and both elevations) when a ring disagrees or lies beyond H."""
+    agreement = ring_agreement(spec, points_sensor, rings, far_m=far_m)
+    if not agreement.ok:
+        raise InputError(agreement.describe(), path=source, scene=scene)
+    return agreement
