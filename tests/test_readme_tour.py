@@ -1,4 +1,4 @@
-"""The README's 5-minute tour runs, command for command, on tiny data (so the README cannot rot).
+"""The README's tour runs, command for command, on tiny data (so the README cannot rot).
 
 The tour is the fenced block between ``<!-- tour:start -->`` and ``<!-- tour:end -->``.
 Each line is run as written in a scratch folder, with only the sizes shrunk (the
