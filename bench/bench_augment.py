@@ -14,7 +14,7 @@ variant 1 (A drawn by the build's sampler) are built by the build's loop
             difference there, labels bit-equal;
   stream    CacheStream with one worker: the stored-variants cache (variants 0, 1) vs the
             variant-0 cache with augment_online=1 (wall samples/s after the first batch).
-``--flops`` also counts the training FLOPs per sample of the full-width model (train-default.toml)
+``--flops`` also counts the training FLOPs per sample of the full-width model
 (pipelines/configs/train-default.toml, one 32 x 1088 sample, forward + loss + backward,
 torch.utils.flop_counter) to bound what one GPU can eat and the cores online augmentation
 needs to feed it.
