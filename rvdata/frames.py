@@ -14,8 +14,8 @@ Which frames (DESIGN.md, "Sweeps of a frame"):
   t0 - dt * (K-1-k) and takes the nearest usable sweep within the tolerance. A frame
   without a full history is skipped and counted.
 * Usable sweep: not in ``plan.bad_sweeps`` and with a finite pose.
-* A scene whose usable sweeps cannot give one frame (fewer than K, or spanning less than
-  (K-1) / frame_rate_hz) is an InputError "needs K sweeps ..., has N" (``assemble_frames``).
+* ``too_short`` says why a scene whose usable sweeps cannot give one frame (fewer than K,
+  or spanning less than (K-1) / frame_rate_hz) has none: "needs K sweeps ..., has N".
 
 Per frame: ``current_SE3_sensor[k] = inverse(global_SE3_sensor[current]) ∘
 global_SE3_sensor[k]`` ([K-1] exactly identity); ``ego_speed_mps`` = sensor displacement
@@ -275,11 +275,6 @@ def assemble_frames(
     table = TrackTable.from_tracks(plan.tracks, config.class_map)
     idx_all = schedule.sweep_indices
     if len(idx_all) == 0:
-        short = too_short(plan, config)
-        if short is not None:
-            paths = set(plan.sweep_paths)
-            raise InputError(short, path=next(iter(paths)) if len(paths) == 1 else None,
-                             scene=plan.scene)
         return
     # Sweeps with an index below keep_from[j] are not needed by frame j or any later one.
     keep_from = np.minimum.accumulate(idx_all.min(axis=1)[::-1])[::-1]

@@ -15,7 +15,7 @@ import pytest
 
 from rvdata.config import BuildConfig
 from rvdata.errors import InputError
-from rvdata.frames import FrameStats, assemble_frames, frame_schedule
+from rvdata.frames import FrameStats, assemble_frames, frame_schedule, too_short
 from rvdata.geometry import SE3, quat_from_yaw
 from rvdata.plan import ScenePlan, Track
 from rvdata.sweeps import count_nonfinite, read_pcd_bin
@@ -424,8 +424,11 @@ def test_a_last_sweep_just_before_its_grid_time_makes_its_frame():
 def test_a_log_too_short_for_k_says_so():
     plan = make_plan(0.4, jitter_us=0, keyframes=False)
     plan = plan_with_times(plan, plan.timestamps_us[:6:2])  # 3 sweeps, 0.2 s
-    with pytest.raises(InputError, match=r"needs 5 sweeps over 0\.4 s, has 3 usable sweeps"):
-        list(assemble_frames(plan, BuildConfig(num_sweeps=5), read_sweep=CountingReader()))
+    assert not list(assemble_frames(plan, BuildConfig(num_sweeps=5), read_sweep=CountingReader()))
+    why = too_short(plan, BuildConfig(num_sweeps=5))
+    assert why is not None
+    assert re.search(r"needs 5 sweeps over 0\.4 s, has 3 usable sweeps", why)
+    assert too_short(plan, BuildConfig(num_sweeps=3)) is None
     assert len(list(assemble_frames(plan, BuildConfig(num_sweeps=3),
                                     read_sweep=CountingReader()))) == 1
 
