@@ -56,6 +56,7 @@ def build_mcap(
     pose_topic: str | None = None,
     static_pose: str | None = None,
     num_sweeps: int | None = None,
+    sensor: str | None = None,
     config_path: str | Path | None = None,
     seed: int | None = None,
     augmentations: int | None = None,
@@ -72,7 +73,9 @@ def build_mcap(
     The flags override the config file: ``lidar_topic`` / ``lidar_frame`` / ``map_frame`` /
     ``pose_topic`` the [mcap] keys of those names, ``static_pose`` ("identity", or
     "x,y,z,qw,qx,qy,qz", or 16 numbers of a row-major 4x4; rvdata.sources.mcap_config.
-    parse_pose) [mcap] static_pose, ``num_sweeps`` [build] num_sweeps. The [mcap] table
+    parse_pose) [mcap] static_pose, ``num_sweeps`` / ``sensor`` (a profile name or file)
+    [build] num_sweeps / sensor. Each sweep's rings are checked against the sensor's
+    elevations as it is read (rvdata.sources.mcap.read_mcap_sweep). The [mcap] table
     (after the flags) is part of the cache's identity (rvcache.json
     ``config.source_config``): a rerun with other topics, fields or slices is refused."""
     options = BuildOptions(out=out, engine=engine, workers=workers, ray_address=ray_address,
@@ -87,6 +90,8 @@ def build_mcap(
     config = resolve_config(config_path, seed=seed, augmentations=augmentations)
     if num_sweeps is not None:
         config = replace(config, num_sweeps=num_sweeps)
+    if sensor is not None:
+        config = config.with_sensor(sensor)
     source = McapSourceConfig.from_toml(config_path)
     if slice_s is not None:
         if not slice_s >= 0:
@@ -103,7 +108,7 @@ def build_mcap(
         raise ConfigError(f"{config_path}: [mcap] flavour is {source.flavour!r}, --flavour {flavour!r}")
 
     def planner(failures: list[InputError]) -> list[ScenePlan]:
-        return plan_mcap(files, source, split=split, failures=failures)
+        return plan_mcap(files, source, split=split, failures=failures, sensor=config.sensor_spec)
 
     return build_cache(planner, source=source.source, config=config, options=options,
                        read_sweep=read_mcap_sweep, source_config=source.to_dict())

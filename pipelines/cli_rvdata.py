@@ -19,7 +19,7 @@ import traceback
 
 from rvdata.errors import ConfigError, RVDataError
 
-COMMANDS = ("synth", "build", "validate", "inspect", "render", "gc")
+COMMANDS = ("synth", "build", "probe", "validate", "inspect", "render", "gc")
 
 
 def build_parser(prog: str, commands: tuple[str, ...], package: str) -> argparse.ArgumentParser:

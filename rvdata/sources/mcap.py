@@ -28,7 +28,10 @@ build can convert in parallel and resume one by one). ``plan_mcap`` (driver) rea
   either way, DESIGN.md "Sweeps of a frame").
 
 ``read_mcap_sweep(plan, i)`` (worker) re-reads message i: one chunk read + CRC check,
-decoded by the schema, fields by name/offset/type (rvdata.sources.mcap_decode).
+decoded by the schema, fields by name/offset/type (rvdata.sources.mcap_decode). With the
+build's sensor in the plan, a sweep that records rings has them checked against its points
+(rvdata.rings: each ring's far points' median elevation against its row's): a wrong profile
+or ring order fails the scene with one line naming the ring and both elevations.
 
 Failures: a file that cannot be planned (truncated, no lidar topic, unknown schema, no
 transform chain from the lidar frame to the map frame, message indexes that disagree with
@@ -55,6 +58,8 @@ from numpy.typing import NDArray
 from rvdata.errors import InputError
 from rvdata.geometry import matrix_to_quat, quat_multiply
 from rvdata.plan import ScenePlan, Track
+from rvdata.rings import ring_agreement
+from rvdata.sensors import SensorSpec
 from rvdata.sources.mcap_config import Flavour, McapSourceConfig, mcap_inputs, stem_of
 from rvdata.sources.mcap_decode import (
     BOX_SCHEMAS,
@@ -113,17 +118,19 @@ def plan_mcap(
     *,
     split: str | None = None,
     failures: list[InputError] | None = None,
+    sensor: SensorSpec | None = None,
 ) -> list[ScenePlan]:
     """One ScenePlan per MCAP file (directories: their ``*.mcap``), in input order.
 
     Files that cannot be planned are collected in ``failures`` when given; without it,
-    one InputError listing them is raised after planning all.
+    one InputError listing them is raised after planning all. ``sensor``: the build's
+    profile, whose rings ``read_mcap_sweep`` checks against each sweep's points.
     """
     config = config if config is not None else McapSourceConfig()
     plans, errors = [], []
     for path in mcap_inputs(inputs):
         try:
-            plan = plan_mcap_file(path, config, split=split)
+            plan = plan_mcap_file(path, config, split=split, sensor=sensor)
             plans.extend(slice_plan(plan, config.slice_s, margin_s=config.slice_margin_s)
                          if config.slice_s > 0 else [plan])
         except InputError as e:  # name the scene (the file's stem) so builds report it
@@ -332,8 +339,10 @@ def _tracks(boxes: list[tuple[int, BoxSample]], tree: TfTree, config: McapSource
     return tuple(tracks)
 
 
-def plan_mcap_file(path: str, config: McapSourceConfig, *, split: str | None = None) -> ScenePlan:
-    """The ScenePlan of one MCAP file; InputError (file, topic, time) when it cannot be."""
+def plan_mcap_file(path: str, config: McapSourceConfig, *, split: str | None = None,
+                   sensor: SensorSpec | None = None) -> ScenePlan:
+    """The ScenePlan of one MCAP file; InputError (file, topic, time) when it cannot be.
+    ``sensor`` (optional): the profile the sweeps' rings are checked against when read."""
     index = McapIndex(path, topic=config.lidar_topic)
     lidar_id, schema = _lidar_channel(index, config)
     sweeps = index.entries([lidar_id])
@@ -429,6 +438,7 @@ def plan_mcap_file(path: str, config: McapSourceConfig, *, split: str | None = N
             "chunk_offsets": np.array([c.start_offset for c in chunk_refs], np.int64),
             "chunk_lengths": np.array([c.length for c in chunk_refs], np.int64),
             "message_offsets": sweeps.offsets.copy(),
+            "sensor": sensor.to_dict() if sensor is not None else None,
         },
         bad_sweeps=bad,
     )
@@ -511,4 +521,23 @@ def read_mcap_sweep(plan: ScenePlan, index: int) -> NDArray[np.float32]:
         raise InputError(f"{where}: point cloud is in frame {frame_id!r}, the plan's poses are "
                          f"for {loc['lidar_frame']!r} (set mcap.lidar_frame)",
                          path=path, scene=plan.scene)
+    sensor = loc.get("sensor")
+    if sensor is not None and np.isfinite(points[:, 4]).any():  # rings against the points
+        agreement = ring_agreement(_spec_of(sensor), points[:, :3], points[:, 4])  # type: ignore[arg-type]
+        if not agreement.ok:
+            raise InputError(f"{where}: {agreement.describe()}", path=path, scene=plan.scene)
     return points
+
+
+_SPECS: dict[str, SensorSpec] = {}
+
+
+def _spec_of(d: dict[str, Any]) -> SensorSpec:
+    """The SensorSpec of a plan's sensor dict (parsed once per process)."""
+    import json
+
+    key = json.dumps(d, sort_keys=True)
+    spec = _SPECS.get(key)
+    if spec is None:
+        spec = _SPECS[key] = SensorSpec.from_dict(d)
+    return spec

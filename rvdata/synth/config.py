@@ -10,7 +10,10 @@ from typing import Any, Literal
 
 from rvdata.errors import ConfigError
 
-SensorName = Literal["hdl32", "lidar64"]
+SensorName = str  # a profile name or file (rvdata.sensors.resolve_sensor)
+Driver = Literal["nuscenes", "ouster", "velodyne"]
+DRIVERS = ("nuscenes", "ouster", "velodyne")
+NUSCENES_PROFILES = ("hdl32", "lidar64")
 
 
 @dataclass(frozen=True)
@@ -18,11 +21,17 @@ class SynthConfig:
     seconds: float = 20.0  # annotated span of a scene (first to last keyframe)
     seed: int = 0
     sensor: SensorName = "hdl32"
+    # How the MCAP writer publishes sweeps (rvdata.synth.mcap_writer): "nuscenes" (as
+    # nuscenes2mcap: unorganized, lidar_top), "ouster" (ouster-ros: organized H x W, ring 0 =
+    # top beam, os_sensor) or "velodyne" (the velodyne driver: unorganized returns, ring 0 =
+    # lowest laser, velodyne). None: nuscenes for hdl32 / lidar64, else ouster for a profile
+    # whose ring 0 is the top beam and velodyne otherwise (``driver_for``).
+    driver: Driver | None = None
     sweep_hz: float = 20.0
     keyframe_every: int = 10  # keyframes at 2 Hz
     timestamp_jitter_us: int = 3000  # uniform +- jitter of non-keyframe sweeps
     dropped_sweep_rate: float = 0.015  # fraction of non-keyframe sweeps missing from the log
-    firings_per_sweep: int | None = None  # None: 1085 for hdl32 (nuScenes: 1,084-1,086), 2048 for lidar64
+    firings_per_sweep: int | None = None  # None: 1085 for hdl32, else the profile's columns
     firing_spread: int = 1  # firings per sweep vary uniformly by +- this
     azimuth_jitter_steps: float = 0.05  # std of each firing's azimuth noise, in firing steps
     # calibration (rvdata.synth.lidar.LaserOptics.spread): optical centres from -this (highest
@@ -45,8 +54,14 @@ class SynthConfig:
             raise ConfigError(f"synth.seconds: expected > 0, got {self.seconds!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ConfigError(f"synth.seed: expected an integer >= 0, got {self.seed!r}")
-        if self.sensor not in ("hdl32", "lidar64"):
-            raise ConfigError(f"synth.sensor: expected 'hdl32' or 'lidar64', got {self.sensor!r}")
+        from rvdata.sensors import resolve_sensor
+
+        if not isinstance(self.sensor, str) or not self.sensor:
+            raise ConfigError(f"synth.sensor: expected a profile name or file, got {self.sensor!r}")
+        resolve_sensor(self.sensor)  # ConfigError naming the known profiles
+        if self.driver is not None and self.driver not in DRIVERS:
+            raise ConfigError(f"synth.driver: expected one of {', '.join(DRIVERS)}, "
+                              f"got {self.driver!r}")
         if not self.sweep_hz > 0 or self.keyframe_every < 1:
             raise ConfigError("synth.sweep_hz must be > 0 and synth.keyframe_every >= 1")
         if not 0 <= self.dropped_sweep_rate < 0.5:
@@ -85,9 +100,26 @@ class SynthConfig:
 
     @property
     def firings(self) -> int:
+        """Firings per turn: firings_per_sweep, else 1085 for hdl32 (nuScenes: 1,084-1,086)
+        and the profile's columns for any other sensor."""
         if self.firings_per_sweep is not None:
             return self.firings_per_sweep
-        return 1085 if self.sensor == "hdl32" else 2048
+        if self.sensor == "hdl32":
+            return 1085
+        from rvdata.sensors import resolve_sensor
+
+        return resolve_sensor(self.sensor).width
+
+    @property
+    def driver_name(self) -> Driver:
+        """The driver whose conventions the logs follow (see ``driver``)."""
+        if self.driver is not None:
+            return self.driver
+        if self.sensor in NUSCENES_PROFILES:
+            return "nuscenes"
+        from rvdata.sensors import resolve_sensor
+
+        return "ouster" if resolve_sensor(self.sensor).ring_order == "highest_first" else "velodyne"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

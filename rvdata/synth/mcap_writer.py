@@ -40,6 +40,7 @@ from rvdata.synth.scene import SimulatedScene, simulate_scene
 log = logging.getLogger(__name__)
 
 McapFlavour = Literal["foxglove", "ros2"]
+PoseSource = Literal["tf", "odometry", "none"]
 FIELDS = ("x", "y", "z", "intensity", "ring")
 # float32 x, y, z, intensity at 0, 4, 8, 12 and the laser as uint16 ring at 16, as the
 # Velodyne ROS 2 driver writes it (ring 0 = the lowest laser)
@@ -357,18 +358,41 @@ def write_mcap_scene(
     version: str = "v1.0-mini",
     annotations: bool = True,
     chunk_size: int = 1 << 20,
+    poses: PoseSource | None = None,
+    flip_rings: bool = False,
 ) -> tuple[int, int]:
-    """Write one simulated scene as an MCAP file; returns (sweeps, boxes) written."""
+    """Write one simulated scene as an MCAP file; returns (sweeps, boxes) written.
+
+    A scene of a vendor driver (``sim.config.driver_name`` "ouster" / "velodyne") is written
+    as that ROS 2 driver publishes it (rvdata.synth.driver_writer: ``poses`` "tf" /
+    "odometry" / "none", default "tf", "none" for velodyne; ``flip_rings``)."""
     if flavour not in ("foxglove", "ros2"):
         raise ConfigError(f"mcap flavour: expected 'foxglove' or 'ros2', got {flavour!r}")
+    driver = sim.config.driver_name
+    if driver != "nuscenes" and flavour != "ros2":
+        raise ConfigError(f"synth: the {driver} driver writes ROS 2 logs (--format mcap-ros2)")
+    if driver == "nuscenes" and (poses not in (None, "tf") or flip_rings):
+        raise ConfigError("synth: poses and flip_rings apply to a vendor driver's logs")
     final = Path(path)
     tmp = final.with_name(f".{final.name}.partial")
-    make: Callable[[str, int], Any] = _Foxglove if flavour == "foxglove" else _Ros2
-    out = make(str(tmp), chunk_size)
+    if driver != "nuscenes":
+        from rvdata.synth.driver_writer import STYLES, DriverLog
+
+        source = poses if poses is not None else ("none" if driver == "velodyne" else "tf")
+        if source not in ("tf", "odometry", "none"):
+            raise ConfigError(f"synth poses: expected tf, odometry or none, got {source!r}")
+        annotations = annotations and source != "none"  # boxes need a map frame
+        out: Any = DriverLog(str(tmp), sim.sensor, STYLES[driver], poses=source,
+                             sweep_s=1.0 / sim.config.sweep_hz, flip_rings=flip_rings,
+                             chunk_size=chunk_size)
+    else:
+        make: Callable[[str, int], Any] = _Foxglove if flavour == "foxglove" else _Ros2
+        out = make(str(tmp), chunk_size)
     n_sweeps = n_boxes = 0
     try:
-        out.metadata({"scene": scene, "log": scene, "split": _split_of(version, scene),
-                      "generator": "rvdata.synth", "profile": sim.profile})
+        if driver == "nuscenes":  # a vendor driver's log names no scene (its file stem does)
+            out.metadata({"scene": scene, "log": scene, "split": _split_of(version, scene),
+                          "generator": "rvdata.synth", "profile": sim.profile})
         kf_of_sweep = {kf.sweep_index: kf for kf in sim.keyframes}
         for s in sim.sweeps:
             if s.dropped:
@@ -406,8 +430,11 @@ def generate_mcap(
     annotations: bool = True,
     config: SynthConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
+    poses: PoseSource | None = None,
+    flip_rings: bool = False,
 ) -> McapSynthSummary:
-    """The scenes ``generate_nuscenes`` makes with these arguments, as ``<scene>.mcap`` files."""
+    """The scenes ``generate_nuscenes`` makes with these arguments, as ``<scene>.mcap`` files
+    (a vendor profile's scenes as its driver writes them: ``write_mcap_scene``)."""
     cfg = config if config is not None else SynthConfig(seconds=seconds, seed=seed, sensor=sensor)  # type: ignore[arg-type]
     names = scene_names(version, scenes)
     root = Path(out_dir)
@@ -417,7 +444,7 @@ def generate_mcap(
         sim = simulate_scene(i, config=cfg)
         path = root / f"{name}.mcap"
         n_s, n_b = write_mcap_scene(sim, path, flavour, scene=name, version=version,
-                                    annotations=annotations)
+                                    annotations=annotations, poses=poses, flip_rings=flip_rings)
         files.append(str(path))
         total_sweeps += n_s
         total_boxes += n_b

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from rvdata.geometry import SE3, quat_from_yaw, wrap_angle
 from rvdata.geometry.boxes import points_in_boxes
-from rvdata.sensors import SensorSpec, sensor_profile
+from rvdata.sensors import SensorSpec, resolve_sensor
 from rvdata.synth import lidar
 from rvdata.synth.config import SynthConfig
 from rvdata.synth.world import EGO_CENTER_X_M, EGO_SIZE_LWH_M, Actor, World, build_world
@@ -89,6 +89,25 @@ def lidar_top_extrinsics() -> SE3:
     return SE3.from_quaternion(LIDAR_TOP_ROTATION_WXYZ, LIDAR_TOP_TRANSLATION_M)
 
 
+def beam_origin_shift(points: NDArray[np.float32], offset_m: float) -> NDArray[np.float32]:
+    """Returns moved out by the beams' origin offset from the spin axis (Ouster's
+    lidar_origin_to_beam_origin): each return's point + offset_m along its azimuth. The
+    rays are cast from the axis; 1-3 cm change no hit that matters, the point's position
+    relative to the frame origin is what a profile's beam_origin_m describes."""
+    out = points.copy()
+    rho = np.hypot(out[:, 0], out[:, 1])
+    hit = rho > 0  # no-returns stay at their optical centre
+    scale = (1.0 + offset_m / rho[hit]).astype(np.float32)
+    out[hit, 0] *= scale
+    out[hit, 1] *= scale
+    return out
+
+
+def roof_extrinsics() -> SE3:
+    """ego_SE3_sensor of a vendor sensor on the roof: at LIDAR_TOP's place, x forward, z up."""
+    return SE3(np.eye(3), np.array(LIDAR_TOP_TRANSLATION_M, np.float64))
+
+
 def _timeline(scene_index: int, cfg: SynthConfig) -> tuple[NDArray[np.int64], NDArray[np.bool_], NDArray[np.bool_]]:
     """(S,) timestamps_us, is_keyframe, dropped."""
     rng = np.random.default_rng([cfg.seed, scene_index, 4])
@@ -157,10 +176,21 @@ def _cast_boxes(world: World, boxes: NDArray[np.float64]) -> lidar.CastBoxes:
 
 
 def laser_optics(cfg: SynthConfig, spec: SensorSpec) -> lidar.LaserOptics:
-    """The simulated sensor's optical centres, firing count spread and azimuth jitter."""
-    return lidar.LaserOptics.spread(spec.height, cfg.optical_offset_m, cfg.elevation_error_deg,
-                                    firing_spread=cfg.firing_spread,
-                                    azimuth_jitter_steps=cfg.azimuth_jitter_steps)
+    """The simulated sensor's optical centres, firing count spread and azimuth jitter.
+
+    nuScenes profiles: a calibration spread around the nominal beams (LaserOptics.spread).
+    A vendor profile is the sensor's own calibration: its beams are exact, each starting at
+    its beam_origin_z_m; an Ouster turns exactly ``width`` columns (no firing spread).
+    """
+    if cfg.driver_name == "nuscenes":
+        return lidar.LaserOptics.spread(spec.height, cfg.optical_offset_m, cfg.elevation_error_deg,
+                                        firing_spread=cfg.firing_spread,
+                                        azimuth_jitter_steps=cfg.azimuth_jitter_steps)
+    z = np.asarray(spec.beam_origin_z_m, np.float64) if spec.beam_origin_z_m else np.zeros(spec.height)
+    return lidar.LaserOptics(
+        optical_z_m=z, elevation_offset_rad=np.zeros(spec.height),
+        firing_spread=0 if cfg.driver_name == "ouster" else cfg.firing_spread,
+        azimuth_jitter_steps=cfg.azimuth_jitter_steps)
 
 
 def ego_self_occlusion(spec: SensorSpec, ego_SE3_sensor: SE3,
@@ -226,9 +256,10 @@ def simulate_scene(
     ray casting (points_sensor None, num_lidar_pts and visibility estimated).
     """
     cfg = config if config is not None else SynthConfig(seconds=seconds, seed=seed, sensor=sensor)  # type: ignore[arg-type]
-    spec = sensor_profile(cfg.sensor)
+    spec = resolve_sensor(cfg.sensor)
+    firings = cfg.firings
     world = build_world(scene_index, cfg, with_structures=cast_points)
-    ego_SE3_sensor = lidar_top_extrinsics()
+    ego_SE3_sensor = lidar_top_extrinsics() if cfg.driver_name == "nuscenes" else roof_extrinsics()
     ts, key, dropped = _timeline(scene_index, cfg)
     t_s = (ts - ts[0]) * 1e-6
     ego_x = np.interp(t_s, world.times_s, world.ego_xy_m[:, 0])
@@ -258,10 +289,12 @@ def simulate_scene(
         g_sensor = g_ego.compose(ego_SE3_sensor)
         if cast:
             rng = np.random.default_rng([cfg.seed, scene_index, 3, i])
-            scan = lidar.cast(spec, cfg.firings, g_sensor, _cast_boxes(world, boxes), n_act, rng,
+            scan = lidar.cast(spec, firings, g_sensor, _cast_boxes(world, boxes), n_act, rng,
                               self_occlusion=body, max_range_m=cfg.max_range_m, range_noise_m=cfg.range_noise_m,
                               dropout_rate=cfg.dropout_rate, block_m=cfg.block_size_m, optics=optics)
             points = scan.points_sensor
+            if spec.beam_origin_m and cfg.driver_name != "nuscenes":
+                points = beam_origin_shift(points, spec.beam_origin_m)
         if key[i]:
             if points is not None:
                 xyz_g = g_sensor.transform_points(points[:, :3].astype(np.float64))
@@ -269,7 +302,7 @@ def simulate_scene(
                 npts = np.bincount(inside[inside >= 0], minlength=n_act)[:n_act].astype(np.int64)
                 frac = scan.actor_returns / np.maximum(scan.actor_rays, 1)
             else:
-                npts = _estimate_points(boxes, g_sensor.translation, spec, cfg.firings) if n_act else np.zeros(0, np.int64)
+                npts = _estimate_points(boxes, g_sensor.translation, spec, firings) if n_act else np.zeros(0, np.int64)
                 dist = np.hypot(boxes[:, 0] - ego_x[i], boxes[:, 1] - ego_y[i])
                 frac = np.clip(1.0 - dist / 100.0, 0.0, 1.0)
             keyframe_data.append((i, boxes, npts, frac))
