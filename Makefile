@@ -1,5 +1,6 @@
 # rvfuse: `make demo` runs the main job on synthetic data; `make test` runs the tests.
-# Both create .venv on first use: torch (CPU wheel) first, then the project with its dev extras.
+# Both create .venv on first use: torch (CPU wheel) first, then the project with every extra
+# (all: the sources, training, Ray, S3) and the dev tools.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -13,7 +14,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e '.[all,dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)

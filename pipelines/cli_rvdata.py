@@ -3,7 +3,8 @@
 
 Exit codes: 0 success; 1 some work failed (scenes that did not convert, a storage that
 refused writes, a damaged cache); 2 usage or config error (bad arguments, another config
-than the cache's, the cache's lease held by another build); 3 an unexpected error (a bug:
+than the cache's, the cache's lease held by another build, a command whose extra is not
+installed: one line naming it, rvdata/extras.py); 3 an unexpected error (a bug:
 one line, the traceback with ``--debug``). A closed stdout (``rvdata inspect | head``)
 ends quietly.
 """
@@ -18,8 +19,9 @@ import sys
 import traceback
 
 from rvdata.errors import ConfigError, RVDataError
+from rvdata.extras import MissingExtraError, as_missing_extra, check_command
 
-COMMANDS = ("synth", "build", "probe", "validate", "inspect", "render", "gc")
+COMMANDS = ("synth", "build", "validate", "inspect", "render", "gc")
 
 
 def build_parser(prog: str, commands: tuple[str, ...], package: str) -> argparse.ArgumentParser:
@@ -48,18 +50,29 @@ def one_line(e: BaseException) -> str:
 
 
 def run(prog: str, commands: tuple[str, ...], package: str, argv: list[str] | None) -> int:
-    parser = build_parser(prog, commands, package)
+    try:
+        parser = build_parser(prog, commands, package)
+    except ModuleNotFoundError as e:  # a command module that imports an extra at its top
+        missing = as_missing_extra(e, prog)
+        if missing is None:
+            raise
+        print(one_line(missing), file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
     try:
+        check_command(_command(prog, args), vars(args))
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
         return code
     except BrokenPipeError:
         return _quiet_broken_pipe()
+    except MissingExtraError as e:
+        print(one_line(e), file=sys.stderr)
+        return 2
     except ConfigError as e:
         from pipelines.lease import LeaseHeldError
 
@@ -73,12 +86,21 @@ def run(prog: str, commands: tuple[str, ...], package: str, argv: list[str] | No
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except Exception as e:
+        missing = as_missing_extra(e, _command(prog, args)) if isinstance(e, ModuleNotFoundError) else None
+        if missing is not None:  # an optional module, imported by the function that needs it
+            print(one_line(missing), file=sys.stderr)
+            return 2
         if args.debug:
             traceback.print_exc()
         first = one_line(e)
         print(f"{prog}: unexpected error: {type(e).__name__}: {first[:500]} "
               f"(rerun with --debug for the traceback)", file=sys.stderr)
         return 3
+
+
+def _command(prog: str, args: argparse.Namespace) -> str:
+    """The command as typed, e.g. "rvdata build nuscenes"."""
+    return " ".join(w for w in (prog, args.command, getattr(args, "source", None)) if w)
 
 
 def _quiet_broken_pipe() -> int:

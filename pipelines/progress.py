@@ -32,9 +32,7 @@ class Progress:
         self._last_line = self._start
         self._bar: Any = None
         self._closed = False
-        if enabled and _isatty(self.stream):
-            from tqdm import tqdm
-
+        if enabled and _isatty(self.stream) and (tqdm := _tqdm()) is not None:
             self._bar = tqdm(total=self.total, unit=unit, desc=desc, file=self.stream,
                              dynamic_ncols=True, smoothing=0.1)
 
@@ -98,3 +96,13 @@ def _isatty(stream: TextIO) -> bool:
         return bool(stream.isatty())
     except (AttributeError, ValueError):
         return False
+
+
+def _tqdm() -> Any:
+    """tqdm's bar class; None without tqdm (it comes with the build and train extras; the core
+    install writes plain lines)."""
+    try:
+        from tqdm import tqdm
+    except ModuleNotFoundError:
+        return None
+    return tqdm

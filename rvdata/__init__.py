@@ -2,7 +2,7 @@
 
 from rvdata.errors import ConfigError, CorruptionError, InputError, RVDataError, SchemaError
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"  # pyproject.toml and docs/CHANGELOG.md (tests/test_packaging.py)
 
 __all__ = [
     "ConfigError",

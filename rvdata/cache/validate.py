@@ -1,7 +1,7 @@
 """validate_cache: is an rvcache complete and consistent? (``rvdata validate CACHE [--deep]``)
 
 Checks, each problem reported with the file, part and sample it concerns:
-* rvcache.json: valid JSON, this reader's major version, the JSON Schema in schemas/;
+* rvcache.json: valid JSON, this reader's major version, its JSON Schema (schemas/);
 * manifest.parquet: readable, columns and types, the rules of SPEC.md section 7 (part paths
   inside the cache, unique sample ids and rows), rows 0..n-1 of each part;
 * manifest <-> parts: every listed part has its commit marker (itself checked as input),
@@ -59,7 +59,9 @@ from rvdata.errors import RVDataError, SchemaError
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schemas" / "rvcache.schema.json"
+# schemas/rvcache.schema.json: rvdata/_schemas links to schemas/ in the repository, and the
+# wheel holds the files themselves (pyproject.toml package-data).
+SCHEMA_PATH = Path(__file__).resolve().parents[1] / "_schemas" / "rvcache.schema.json"
 MAX_PROBLEMS = 200
 
 
@@ -95,8 +97,9 @@ class ValidationReport:
 
 
 def _schema_problems(doc: dict[str, Any]) -> list[str]:
-    if not SCHEMA_PATH.exists():
-        return []
+    if not SCHEMA_PATH.is_file():  # a broken installation, not a problem of the cache
+        raise FileNotFoundError(f"{SCHEMA_PATH}: the JSON Schema of {METADATA_NAME} is missing "
+                                f"from this installation of rvfuse")
     import jsonschema
 
     schema = json.loads(SCHEMA_PATH.read_text())

@@ -1,0 +1,136 @@
+#!/usr/bin/env bash
+# The cache reader as another team installs it: the wheel alone (no extras) in a fresh venv,
+# on numpy 2 and the newest pyarrow the package index offers. There it reads a cache that the
+# main venv (.venv: numpy 1.x, nuscenes-devkit, numba) built, checks every key of every sample
+# bit for bit against the main venv's reader, and runs `rvdata validate --deep` and
+# `rvdata inspect`; the commands of the extras it lacks must name their extra in one line.
+#
+#   .ci/reader_check.sh          (after `make`; .ci/run calls it)
+#
+# The reference samples go from one venv to the other as an .npz of plain arrays (box_id as a
+# unicode array), read with allow_pickle=False. pip's own cache makes a rerun faster; a clean
+# machine downloads the core's wheels once.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MAIN_PY=$PWD/.venv/bin/python
+BASE_PY=${PYTHON:-python3}
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+start=$(date +%s)
+step() { echo "reader check: $* ($(($(date +%s) - start)) s)"; }
+
+step "wheel"
+"$MAIN_PY" -m pip wheel --quiet --no-deps --no-build-isolation -w "$work/wheel" . >/dev/null
+wheel=$(ls "$work"/wheel/rvfuse-*.whl)
+
+step "a cache built by the main venv"
+"$MAIN_PY" -m pipelines.cli_rvdata synth "$work/data" --scenes 1 --seconds 2 --seed 3 2>/dev/null
+"$MAIN_PY" -m pipelines.cli_rvdata build nuscenes --dataroot "$work/data" --version v1.0-mini --out "$work/cache" \
+  --augmentations 1 --workers 1 --quiet
+
+step "the main venv's samples"
+"$MAIN_PY" - "$work/cache" "$work/reference.npz" <<'EOF'
+import sys
+
+import numpy as np
+
+import rvdata
+
+cache = rvdata.open_cache(sys.argv[1])
+arrays = {"num_samples": np.int64(len(cache))}
+for i in range(len(cache)):
+    for key, value in cache[i].items():
+        a = np.asarray(value)
+        arrays[f"{i}/{key}"] = a.astype(np.str_) if a.dtype == object else a  # box_id: str
+np.savez(sys.argv[2], **arrays)
+print(f"  numpy {np.__version__}: {len(cache)} samples, {len(arrays) - 1} arrays")
+EOF
+
+step "a fresh venv with the wheel alone"
+unset PYTHONPATH  # it sees only what it installed
+"$BASE_PY" -m venv --without-pip "$work/venv"  # the main venv's pip installs into it (--python)
+VPY="$work/venv/bin/python"
+if ! "$MAIN_PY" -m pip --python "$VPY" install --quiet --disable-pip-version-check "$wheel" \
+    'numpy>=2' pyarrow --upgrade >"$work/pip.log" 2>&1; then
+  cat "$work/pip.log" >&2
+  exit 1
+fi
+# Nothing but the core (and what it pulls in): no extra came along.
+"$VPY" - <<'EOF'
+import importlib.util
+import sys
+
+extras = ["torch", "nuscenes", "mcap", "foxglove", "matplotlib", "shapely", "scipy", "numba",
+          "s3fs", "ray", "tqdm"]
+found = [m for m in extras if importlib.util.find_spec(m) is not None]
+if found:
+    sys.exit(f"reader check: the core install brought {found}")
+EOF
+
+step "read, compare bit for bit, validate, inspect (numpy 2, newest pyarrow)"
+cd "$work"  # the repository is not on this venv's path: rvdata is the wheel's
+"$VPY" - "$work/cache" "$work/reference.npz" <<'EOF'
+import sys
+
+import numpy as np
+import pyarrow
+
+import rvdata
+
+if not rvdata.__file__.startswith(sys.prefix):
+    sys.exit(f"reader check: rvdata imported from {rvdata.__file__}, not from the wheel")
+if int(np.__version__.split(".")[0]) < 2:
+    sys.exit(f"reader check: numpy {np.__version__}, expected 2.x")
+ref = np.load(sys.argv[2], allow_pickle=False)
+cache = rvdata.open_cache(sys.argv[1])
+n = int(ref["num_samples"])
+if len(cache) != n:
+    sys.exit(f"reader check: {len(cache)} samples, the main venv read {n}")
+problems, checked = [], 0
+for i in range(n):
+    sample = cache[i]
+    want = {k.split("/", 1)[1] for k in ref.files if k.startswith(f"{i}/")}
+    if set(sample) != want:
+        problems.append(f"sample {i}: keys {sorted(set(sample) ^ want)} differ")
+    for key, value in sample.items():
+        a = np.asarray(value)
+        a = a.astype(np.str_) if a.dtype == object else a
+        b = ref[f"{i}/{key}"] if key in want else None
+        checked += 1
+        if b is None or a.dtype != b.dtype or a.shape != b.shape or a.tobytes() != b.tobytes():
+            problems.append(f"sample {i} {key}: differs from the main venv's reader")
+heavy = sorted({"torch", "nuscenes", "mcap", "foxglove", "matplotlib", "shapely", "scipy",
+                "numba", "s3fs", "ray", "tqdm"} & set(sys.modules))
+if heavy:
+    problems.append(f"reading imported {heavy}")
+if problems:
+    sys.exit("reader check: " + "; ".join(problems[:20]))
+print(f"  numpy {np.__version__}, pyarrow {pyarrow.__version__}: {n} samples, {checked} arrays "
+      f"bit-identical to the main venv's reader")
+EOF
+"$work/venv/bin/rvdata" validate --deep "$work/cache"
+"$work/venv/bin/rvdata" inspect "$work/cache" >"$work/inspect.txt"
+head -3 "$work/inspect.txt" | sed 's/^/  /'
+"$work/venv/bin/rvdata" --help >/dev/null
+
+step "the extras' commands name their extra"
+expect_extra() {  # EXTRA COMMAND...: exit 2 and one line naming the extra
+  local extra=$1 out rc=0
+  shift
+  out=$("$@" 2>&1) || rc=$?
+  if [[ $rc -ne 2 || $(printf '%s\n' "$out" | wc -l) -ne 1 || $out != *"pip install 'rvfuse[$extra]'"* ]]; then
+    echo "reader check: '$*' gave exit $rc and: $out" >&2
+    exit 1
+  fi
+  echo "  $out"
+}
+bin="$work/venv/bin"
+expect_extra nuscenes "$bin/rvdata" build nuscenes --dataroot "$work/data" --out "$work/no-cache"
+expect_extra mcap "$bin/rvdata" synth "$work/no-mcap" --format mcap-foxglove
+expect_extra plot "$bin/rvdata" render "$work/cache" --out "$work/no-render"
+expect_extra train "$bin/rvmodel" --help
+if [[ -e "$work/no-cache" ]]; then
+  echo "reader check: rvdata build nuscenes without its extra wrote $work/no-cache" >&2
+  exit 1
+fi
+step "done"
