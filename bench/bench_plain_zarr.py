@@ -13,8 +13,9 @@ rounds over the same random samples, ms per sample (wall and CPU of this process
                 one chunk per array and row, and derives the derived keys with numpy;
   zarr-opened   the stored arrays only, every array opened once beforehand (zarr.open_array),
                 ``arr[row]`` per frame array and ``arr[r]`` per sweep row;
-  zarr-async    the same reads gathered concurrently on one event loop (zarr's AsyncArray
-                ``getitem``): the frame arrays, then the K sweep rows of every sweep array;
+  zarr-async    the same reads gathered concurrently on one event loop (zarr.api.asynchronous
+                ``open_array``, then ``AsyncArray.getitem``): the frame arrays, then the K sweep
+                rows of every sweep array;
   zarr-block    B consecutive frame rows of a part at once (``--block``, default 16 = S: one
                 whole shard): ``arr[a:b]`` per frame array and one slice over the sweep rows
                 they use per sweep array (consecutive frames share K-1 of their sweeps);
@@ -77,6 +78,7 @@ class PlainZarr:
     def __init__(self, cache: str, *, count: bool = False) -> None:
         import pyarrow.parquet as pq
         import zarr
+        import zarr.api.asynchronous as zarr_async
         from zarr.storage import LocalStore, LoggingStore
 
         local = LocalStore(cache, read_only=True)
@@ -89,7 +91,12 @@ class PlainZarr:
         for group in sorted(set(manifest["part_path"])):
             names = zarr.open_group(self.store, path=group, mode="r").attrs["rvcache"]["arrays"]
             self.arrays[group] = {n: zarr.open_array(self.store, path=f"{group}/{n}", mode="r") for n in names}
-            self.async_arrays[group] = {n: a._async_array for n, a in self.arrays[group].items()}
+            async def open_all(group: str = group, names: list[str] = names) -> list[Any]:
+                return await asyncio.gather(*(zarr_async.open_array(store=self.store, path=f"{group}/{n}",
+                                                                    mode="r") for n in names))
+
+            opened = self.loop.run_until_complete(open_all())
+            self.async_arrays[group] = dict(zip(names, opened, strict=True))
 
     @staticmethod
     def assemble(frames: dict[str, Any], sweeps: list[dict[str, Any]]) -> dict[str, Any]:
