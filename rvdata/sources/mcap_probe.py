@@ -50,6 +50,7 @@ FAR_M = 5.0  # rings' elevations are measured on points at least this far ...
 NEAR_M = 2.0  # ... or this far for a ring without such points
 FIT_DEG = 0.15  # a profile whose mean ring elevation error is below this fits
 MAX_FITS = 3
+LIDAR_CHILD = "(the lidar frame)"  # what a PoseStamped's pose is of, as the build reads it
 _TYPE_NAMES = {"ros2": {1: "int8", 2: "uint8", 3: "int16", 4: "uint16", 5: "int32", 6: "uint32",
                         7: "float32", 8: "float64"},
                "foxglove": {1: "uint8", 2: "int8", 3: "uint16", 4: "int16", 5: "uint32",
@@ -275,7 +276,8 @@ def _pose_topics(index: McapIndex) -> list[tuple[str, str, str, str, int]]:
         frame = child = ""
         if first:
             try:
-                (s,) = poses_from(first[0][1], schema.name, "?")
+                (s,) = poses_from(first[0][1], schema.name,
+                                  "" if schema.name == "nav_msgs/msg/Odometry" else LIDAR_CHILD)
                 frame, child = s.parent, s.child
             except DecodeError:
                 pass
@@ -290,8 +292,7 @@ def _chain(frame: str, parents: dict[str, str]) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _command(path: str, cloud: CloudTopic, chain: tuple[str, ...],
-             pose_topics: list[tuple[str, str, str, str, int]]) -> str:
+def _command(path: str, cloud: CloudTopic, chain: tuple[str, ...], via: dict[str, str]) -> str:
     parts = ["rvdata build mcap", f"--input {path}", f"--lidar-topic {cloud.topic}"]
     if cloud.frame_id:
         parts.append(f"--lidar-frame {cloud.frame_id}")
@@ -299,13 +300,11 @@ def _command(path: str, cloud: CloudTopic, chain: tuple[str, ...],
     parts.append(f"--sensor {fit.name}" if fit is not None else "--sensor <profile or calibration file>")
     root = chain[-1] if len(chain) > 1 else ""
     if root:
+        topic = next((via[f] for f in chain if f in via), None)
+        if topic is not None:
+            parts.append(f"--pose-topic {topic}")
         if root != "map":
             parts.append(f"--map-frame {root}")
-    elif pose_topics:
-        topic, _, frame, _, _ = pose_topics[0]
-        parts.append(f"--pose-topic {topic}")
-        if frame and frame != "map":
-            parts.append(f"--map-frame {frame}")
     else:
         parts.append("--static-pose")
     k = 5
@@ -338,12 +337,15 @@ def probe_mcap(path: str, *, sweeps: int = 3) -> ProbeReport:
     families = {POINTCLOUD_SCHEMAS[c.schema] for c in clouds}
     edges, parents = _tf(index)
     poses = _pose_topics(index)
-    for _, _, frame, child, _ in poses:  # a pose topic is an edge too (as the build sees it)
-        if frame and child and child != "?" and child not in parents:
-            parents[child] = frame
-    chains = {c.frame_id: _chain(c.frame_id, parents) for c in clouds if c.frame_id}
     best = max(clouds, key=lambda c: (c.messages, c.points_per_sweep))
-    command = _command(path, best, chains.get(best.frame_id, (best.frame_id,)), poses)
+    via: dict[str, str] = {}  # child frame -> the pose topic whose edge it is
+    for topic, _, frame, child, _ in poses:  # a pose topic is an edge too (as the build sees it)
+        child = best.frame_id if child == LIDAR_CHILD else child
+        if frame and child and child not in parents:
+            parents[child] = frame
+            via[child] = topic
+    chains = {c.frame_id: _chain(c.frame_id, parents) for c in clouds if c.frame_id}
+    command = _command(path, best, chains.get(best.frame_id, (best.frame_id,)), via)
     return ProbeReport(path, "/".join(sorted(families)), round(time.perf_counter() - t0, 3),
                        topics, clouds, tuple(edges), tuple(poses), chains, command)
 

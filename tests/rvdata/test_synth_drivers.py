@@ -140,3 +140,18 @@ def test_ouster_columns_are_staggered_by_the_beam_azimuths() -> None:
     d = ((az[66, both] - az[0, both] + 180) % 360) - 180
     assert np.median(d) == pytest.approx((shifts[66] - shifts[0]) * step, abs=0.3 * step)
     assert shifts[66] != shifts[0]
+
+
+def test_synth_cli_writes_a_vendor_sensor_as_its_driver(tmp_path: Path) -> None:
+    from pipelines.cli_rvdata import main
+
+    out = tmp_path / "vlp"
+    assert main(["synth", str(out), "--sensor", "vlp16", "--format", "mcap-ros2", "--scenes", "1",
+                 "--seconds", "0.4", "--sweep-hz", "10", "--columns", "128", "--poses", "odometry"]) == 0
+    (log,) = sorted(out.glob("*.mcap"))
+    topics = McapIndex(str(log)).topics()
+    assert topics["/velodyne_points"] == "sensor_msgs/msg/PointCloud2"
+    assert topics["/odom"] == "nav_msgs/msg/Odometry"
+    assert "/tf" not in topics
+    assert main(["synth", str(tmp_path / "nu"), "--sensor", "vlp16", "--scenes", "1"]) == 2
+    assert main(["synth", str(tmp_path / "x"), "--sensor", "nope", "--format", "mcap-ros2"]) == 2
