@@ -13,15 +13,23 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MAIN_PY=$PWD/.venv/bin/python
+unset PYTHONPATH  # each venv sees only what it installed
 BASE_PY=${PYTHON:-python3}
 work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+trap 'kill $(jobs -p) 2>/dev/null; rm -rf "$work"' EXIT
 start=$(date +%s)
 step() { echo "reader check: $* ($(($(date +%s) - start)) s)"; }
 
 step "wheel"
 "$MAIN_PY" -m pip wheel --quiet --no-deps --no-build-isolation -w "$work/wheel" . >/dev/null
 wheel=$(ls "$work"/wheel/rvfuse-*.whl)
+
+step "a fresh venv with the wheel alone (installing while the main venv builds a cache)"
+"$BASE_PY" -m venv --without-pip "$work/venv"  # the main venv's pip installs into it (--python)
+VPY="$work/venv/bin/python"
+"$MAIN_PY" -m pip --python "$VPY" install --quiet --disable-pip-version-check "$wheel" \
+  'numpy>=2' pyarrow --upgrade >"$work/pip.log" 2>&1 &
+pip_pid=$!
 
 step "a cache built by the main venv"
 "$MAIN_PY" -m pipelines.cli_rvdata synth "$work/data" --scenes 1 --seconds 2 --seed 3 2>/dev/null
@@ -46,12 +54,8 @@ np.savez(sys.argv[2], **arrays)
 print(f"  numpy {np.__version__}: {len(cache)} samples, {len(arrays) - 1} arrays")
 EOF
 
-step "a fresh venv with the wheel alone"
-unset PYTHONPATH  # it sees only what it installed
-"$BASE_PY" -m venv --without-pip "$work/venv"  # the main venv's pip installs into it (--python)
-VPY="$work/venv/bin/python"
-if ! "$MAIN_PY" -m pip --python "$VPY" install --quiet --disable-pip-version-check "$wheel" \
-    'numpy>=2' pyarrow --upgrade >"$work/pip.log" 2>&1; then
+step "the fresh venv"
+if ! wait "$pip_pid"; then
   cat "$work/pip.log" >&2
   exit 1
 fi
@@ -114,23 +118,29 @@ head -3 "$work/inspect.txt" | sed 's/^/  /'
 "$work/venv/bin/rvdata" --help >/dev/null
 
 step "the extras' commands name their extra"
-expect_extra() {  # EXTRA COMMAND...: exit 2 and one line naming the extra
-  local extra=$1 out rc=0
-  shift
-  out=$("$@" 2>&1) || rc=$?
-  if [[ $rc -ne 2 || $(printf '%s\n' "$out" | wc -l) -ne 1 || $out != *"pip install 'rvfuse[$extra]'"* ]]; then
-    echo "reader check: '$*' gave exit $rc and: $out" >&2
+bin="$work/venv/bin"
+checks=(
+  "nuscenes|$bin/rvdata build nuscenes --dataroot $work/data --out $work/no-cache"
+  "mcap|$bin/rvdata synth $work/no-mcap --format mcap-foxglove"
+  "plot|$bin/rvdata render $work/cache --out $work/no-render.png"
+  "train|$bin/rvmodel --help"
+)
+for i in "${!checks[@]}"; do  # at once: each is an interpreter start
+  ( rc=0; ${checks[$i]#*|} >"$work/extra$i.txt" 2>&1 || rc=$?; echo "$rc" >"$work/extra$i.rc" ) &
+done
+wait
+for i in "${!checks[@]}"; do  # exit 2 and one line naming the extra
+  extra=${checks[$i]%%|*} out=$(cat "$work/extra$i.txt") rc=$(cat "$work/extra$i.rc")
+  if [[ $rc -ne 2 || $(wc -l <"$work/extra$i.txt") -ne 1 || $out != *"pip install 'rvfuse[$extra]'"* ]]; then
+    echo "reader check: '${checks[$i]#*|}' gave exit $rc and: $out" >&2
     exit 1
   fi
   echo "  $out"
-}
-bin="$work/venv/bin"
-expect_extra nuscenes "$bin/rvdata" build nuscenes --dataroot "$work/data" --out "$work/no-cache"
-expect_extra mcap "$bin/rvdata" synth "$work/no-mcap" --format mcap-foxglove
-expect_extra plot "$bin/rvdata" render "$work/cache" --out "$work/no-render"
-expect_extra train "$bin/rvmodel" --help
-if [[ -e "$work/no-cache" ]]; then
-  echo "reader check: rvdata build nuscenes without its extra wrote $work/no-cache" >&2
-  exit 1
-fi
+done
+for path in "$work/no-cache" "$work/no-mcap" "$work/no-render.png"; do
+  if [[ -e $path ]]; then
+    echo "reader check: a command without its extra wrote $path" >&2
+    exit 1
+  fi
+done
 step "done"

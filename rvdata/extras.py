@@ -44,6 +44,11 @@ COMMAND_EXTRAS: dict[str, tuple[str, ...]] = {
     "rvmodel": ("train",),
     "rvmodel export-mcap": ("train", "mcap"),
 }
+# (command, option, the start of its value) -> extras; an s3:// URL in any option adds s3.
+OPTION_EXTRAS: dict[tuple[str, str, str], tuple[str, ...]] = {
+    ("rvdata synth", "fmt", "mcap-"): ("mcap", "nuscenes"),  # the MCAP writers; devkit's splits
+    ("rvdata build", "engine", "ray"): ("ray",),
+}
 
 
 class MissingExtraError(ConfigError):
@@ -96,12 +101,15 @@ def as_missing_extra(error: ModuleNotFoundError, what: str) -> MissingExtraError
 
 def needed_extras(command: str, options: dict[str, object]) -> list[str]:
     """The extras that ``command`` (e.g. "rvdata build nuscenes") needs with ``options`` (its
-    parsed arguments): COMMAND_EXTRAS, ``ray`` for ``engine="ray"``, ``s3`` for an s3:// URL."""
-    extras = [e for name, es in COMMAND_EXTRAS.items()
-              if command == name or command.startswith(name + " ") for e in es]
+    parsed arguments, by dest): COMMAND_EXTRAS, then OPTION_EXTRAS, then s3 for an s3:// URL."""
+
+    def within(name: str) -> bool:
+        return command == name or command.startswith(name + " ")
+
+    extras = [e for name, es in COMMAND_EXTRAS.items() if within(name) for e in es]
+    extras += [e for (name, dest, start), es in OPTION_EXTRAS.items()
+               if within(name) and str(options.get(dest, "")).startswith(start) for e in es]
     values = [v for val in options.values() for v in (val if isinstance(val, list | tuple) else [val])]
-    if options.get("engine") == "ray":
-        extras.append("ray")
     if any(isinstance(v, str) and v.startswith(("s3://", "s3a://")) for v in values):
         extras.append("s3")
     return list(dict.fromkeys(extras))

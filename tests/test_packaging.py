@@ -159,6 +159,9 @@ def test_require():
     ("rvdata build mcap", {"input": ["a.mcap", "s3://b/x.mcap"]}, ["mcap", "s3"]),
     ("rvdata inspect", {"cache": "cache"}, []),
     ("rvmodel export-mcap", {}, ["train", "mcap"]),
+    ("rvdata synth", {"fmt": "mcap-ros2", "out": "d"}, ["mcap", "nuscenes"]),
+    ("rvdata synth", {"fmt": "nuscenes", "out": "d"}, []),
+    ("rvdata build nuscenes", {"engine": "ray"}, ["nuscenes", "ray"]),
 ])
 def test_needed_extras(command, options, want):
     assert extras.needed_extras(command, options) == want
