@@ -8,6 +8,7 @@ import re
 from pathlib import Path
 
 import jsonschema
+import numpy as np
 import pytest
 
 from rvdata import open_cache
@@ -48,6 +49,51 @@ def test_spec_example_reads_the_same_sample(which, tiny_cache, store_all_cache):
     exec(compile(spec_example(), "SPEC.md example", "exec"), scope)
     assert_same_sample(scope["sample"], open_cache(url)[0], where=f"SPEC example ({which})")
     assert_same_sample(scope["sample"], tiny_cache.samples[0])
+
+
+def spec_block_reader() -> str:
+    text = (SCHEMAS / "SPEC.md").read_text()
+    section = text[text.index("## 10. Reading with zarr-python alone"):]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+@pytest.mark.parametrize("which", ["default", "store-all", "vector"])
+def test_spec_block_reader_reads_what_rvdata_reads(which, tiny_cache, store_all_cache):
+    """Section 10's whole-shard reader (zarr-python alone) gives every manifest row's stored
+    arrays as rvdata's read_stored does, bit for bit, and refuses a chunk never written."""
+    from tests.rvdata.test_content_hash import VECTOR
+
+    url = {"default": tiny_cache.url, "store-all": store_all_cache, "vector": str(VECTOR)}[which]
+    scope: dict = {"CACHE": url}
+    exec(compile(spec_block_reader(), "SPEC.md section 10", "exec"), scope)
+    cache = open_cache(url)
+    rows = cache.manifest.select(["part_path", "row"]).to_pylist()
+    for i, r in enumerate(rows):
+        got, want = scope["stored"][(r["part_path"], r["row"])], cache.read_stored(i)
+        assert set(got) == set(want), (which, i)
+        for k, w in want.items():
+            g = np.asarray(got[k])
+            same = list(g) == list(w) if w.dtype == object else (g.dtype, g.shape, g.tobytes()) == (
+                w.dtype, w.shape, w.tobytes())
+            assert same, (which, i, k)
+
+
+def test_spec_block_reader_refuses_a_chunk_never_written(tiny_cache, tmp_path):
+    import shutil
+
+    import crc32c
+
+    url = tmp_path / "cache"
+    shutil.copytree(tiny_cache.url, url)
+    group = open_cache(str(url)).manifest.column("part_path")[0].as_py()
+    shard = url / group / "frames" / "num_objects" / "c" / "0"  # 1-d: rows only
+    S = json.loads((url / group / "zarr.json").read_text())["attributes"]["rvcache"]["samples_per_shard"]
+    raw = bytearray(shard.read_bytes())
+    raw[16:32] = b"\xff" * 16  # row 1's index entry: never written, under a valid index crc32c
+    raw[16 * S:16 * S + 4] = crc32c.crc32c(bytes(raw[:16 * S])).to_bytes(4, "little")
+    shard.write_bytes(bytes(raw))
+    with pytest.raises(AssertionError, match="row 1 never written"):
+        exec(compile(spec_block_reader(), "SPEC.md section 10", "exec"), {"CACHE": str(url)})
 
 
 def test_rvcache_json_matches_its_schema(tiny_cache):
