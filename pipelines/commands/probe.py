@@ -18,6 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("log", help="an MCAP file (local path or fsspec URL)")
     p.add_argument("--sweeps", type=positive_int, default=3,
                    help="point clouds to read per cloud topic, spread over the log (default 3)")
+    p.add_argument("--save-metadata", default=None, metavar="FILE",
+                   help="write the sensor metadata JSON the log carries (ouster-ros "
+                        "/ouster/metadata) to FILE, for --sensor FILE")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_run)
 
@@ -25,6 +28,6 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 def _run(args: argparse.Namespace) -> int:
     from rvdata.sources.mcap_probe import format_probe, probe_mcap
 
-    report = probe_mcap(args.log, sweeps=args.sweeps)
+    report = probe_mcap(args.log, sweeps=args.sweeps, save_metadata=args.save_metadata)
     print(json.dumps(report.to_dict(), indent=1) if args.json else format_probe(report))
     return 0

@@ -14,6 +14,8 @@ spread over the log), never the whole file:
   >= FAR_M, where the beams' origin offsets are below a hundredth of a degree) against
   every built-in profile with that many beams, in both ring orders; ranked by the mean
   absolute difference, with the ring order that fits;
+* the sensor's own metadata where the log carries it (ouster-ros' /ouster/metadata, a
+  std_msgs/msg/String JSON), fitted like the built-ins and saved on request;
 * the build command for that log: topic, frame, pose source, sensor and K.
 
 Notation: R: rings of a cloud, S: sweeps read.
@@ -29,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rvdata.errors import InputError
+from rvdata.sensors import PROFILES
 from rvdata.sources.mcap_decode import (
     POINTCLOUD_SCHEMAS,
     POSE_SCHEMAS,
@@ -48,7 +51,6 @@ logger = logging.getLogger(__name__)
 
 FAR_M = 5.0  # rings' elevations are measured on points at least this far ...
 NEAR_M = 2.0  # ... or this far for a ring without such points
-FIT_DEG = 0.15  # a profile whose mean ring elevation error is below this fits
 MAX_FITS = 3
 LIDAR_CHILD = "(the lidar frame)"  # what a PoseStamped's pose is of, as the build reads it
 _TYPE_NAMES = {"ros2": {1: "int8", 2: "uint8", 3: "int16", 4: "uint16", 5: "int32", 6: "uint32",
@@ -68,10 +70,7 @@ class ProfileFit:
     profile_ring_order: str  # what the profile says
     mean_abs_error_deg: float
     max_abs_error_deg: float
-
-    @property
-    def fits(self) -> bool:
-        return self.mean_abs_error_deg <= FIT_DEG
+    fits: bool  # in that ring order, every measured ring passes the build's check (rvdata.rings)
 
 
 @dataclass(frozen=True)
@@ -104,6 +103,9 @@ class ProbeReport:
     pose_topics: tuple[tuple[str, str, str, str, int], ...]  # (topic, schema, frame, child, n)
     chains: dict[str, tuple[str, ...]] = field(default_factory=dict)  # cloud frame -> up to root
     command: str = ""
+    # the sensor's own calibration found in the log (ouster-ros' /ouster/metadata):
+    # (topic, profile name, H, W, saved to ("" = not saved))
+    sensor_metadata: tuple[tuple[str, str, int, int, str], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -167,32 +169,42 @@ def ring_elevations(points: NDArray[np.float32], far_m: float = FAR_M
     return rings, med
 
 
-def fit_profiles(rings: NDArray[np.int64], elevations_deg: NDArray[np.float64]
+def fit_profiles(points: NDArray[np.float32], extra: dict[str, Any] | None = None
                  ) -> list[ProfileFit]:
-    """Every built-in profile with max ring + 1 beams, each in its better ring order,
-    ranked by the mean absolute elevation difference over the measured rings."""
-    from rvdata.sensors import PROFILES, SensorSpec
+    """Every built-in profile (and ``extra``: name -> SensorSpec) with max ring + 1 beams
+    against (N, 5) points with rings: each ring's far points' median elevation, seen from the
+    profile's beam origin (rvdata.rings.ring_elevations), against its row's elevation in
+    either ring order; each profile in its better order, ranked by the mean absolute
+    difference over the measured rings. It fits when the build's ring check
+    (rvdata.rings.ring_agreement) passes in that order."""
+    from dataclasses import replace
 
-    good = np.isfinite(elevations_deg)
-    if not good.any():
+    from rvdata.rings import ring_agreement
+    from rvdata.rings import ring_elevations as measured_elevations
+
+    ring = np.asarray(points[:, 4], np.float64)
+    if not np.isfinite(ring).any():
         return []
-    h = int(rings.max()) + 1
+    h = int(np.nanmax(ring)) + 1
     fits = []
-    for name, spec in sorted(PROFILES.items()):
-        if spec.height != h:
+    for name, spec in [*sorted(PROFILES.items()), *sorted((extra or {}).items())]:
+        if spec.height != h or spec.ring_order == "table":
             continue
-        table = np.asarray(spec.elevations_deg)  # by row, row 0 = highest
         best = None
         for order in ("lowest_first", "highest_first"):
-            rows = (h - 1 - rings) if order == "lowest_first" else rings
-            err = np.abs(table[rows[good]] - elevations_deg[good])
-            cand = (float(err.mean()), float(err.max()), order)
-            if best is None or cand < best:
+            as_order = replace(spec, ring_order=order)
+            rings, el, _ = measured_elevations(points, ring, as_order)
+            if not len(rings):
+                continue
+            table = np.asarray(spec.elevations_deg)[as_order.ring_to_row(rings)]
+            err = np.abs(table - el)
+            cand = (float(err.mean()), float(err.max()), order, as_order)
+            if best is None or cand[:3] < best[:3]:
                 best = cand
-        assert best is not None
-        spec_order = spec.ring_order if isinstance(spec, SensorSpec) else "lowest_first"
-        fits.append(ProfileFit(name, spec.height, spec.width, best[2], spec_order,
-                               round(best[0], 4), round(best[1], 4)))
+        if best is not None:
+            ok = ring_agreement(best[3], points[:, :3], ring).ok
+            fits.append(ProfileFit(name, spec.height, spec.width, best[2], spec.ring_order,
+                                   round(best[0], 4), round(best[1], 4), ok))
     return sorted(fits, key=lambda f: (f.mean_abs_error_deg, f.name))
 
 
@@ -204,7 +216,33 @@ def _field_strings(msg: Any, family: str) -> tuple[str, ...]:
     return tuple(f"{f.name}@{int(f.offset)}:{names.get(int(f.type), int(f.type))}" for f in msg.fields)
 
 
-def _cloud(index: McapIndex, cid: int, sweeps: int) -> CloudTopic:
+def _sensor_metadata(index: McapIndex) -> list[tuple[str, str, Any]]:
+    """(topic, JSON text, SensorSpec) of each std_msgs/msg/String topic named *metadata whose
+    first message is an Ouster metadata JSON (ouster-ros latches it on /ouster/metadata)."""
+    from rvdata.errors import ConfigError
+    from rvdata.sensor_files import profile_from_ouster_json
+
+    out = []
+    for cid, ch in sorted(index.channels.items()):
+        schema = index.schemas.get(ch.schema_id)
+        if schema is None or schema.name != "std_msgs/msg/String" or not ch.topic.endswith("metadata"):
+            continue
+        first = _read_messages(index, cid, [0]) if len(index.entries([cid]).log_times_ns) else []
+        if not first:
+            continue
+        text = str(first[0][1].data)
+        try:
+            spec = profile_from_ouster_json(text, source=f"{index.path}: topic {ch.topic}",
+                                            default_name=f"{ch.topic} metadata")
+        except ConfigError as e:
+            logger.info("%s", e)
+            continue
+        out.append((ch.topic, text, spec))
+    return out
+
+
+def _cloud(index: McapIndex, cid: int, sweeps: int, extra: dict[str, Any] | None = None
+           ) -> CloudTopic:
     ch = index.channels[cid]
     sname = index.schemas[ch.schema_id].name
     family = POINTCLOUD_SCHEMAS[sname]
@@ -238,12 +276,13 @@ def _cloud(index: McapIndex, cid: int, sweeps: int) -> CloudTopic:
     elev: tuple[float, ...] = ()
     fits: tuple[ProfileFit, ...] = ()
     if ring_field:
-        rings_present, med = ring_elevations(np.concatenate(pts))
+        every = np.concatenate(pts)
+        rings_present, med = ring_elevations(every)
         if len(rings_present) and rings_present.min() >= 0:
             full = np.full(int(rings_present.max()) + 1, np.nan)
             full[rings_present] = med
             elev = tuple(round(float(v), 4) for v in full)
-            fits = tuple(fit_profiles(rings_present, med))
+            fits = tuple(fit_profiles(every, extra))
     return CloudTopic(ch.topic, sname, frame, n, round(hz, 3), fields, height > 1, height, width,
                       int(np.median(counts)), int(np.median(returns)), ring_field,
                       len(rings_present), elev, fits)
@@ -292,12 +331,20 @@ def _chain(frame: str, parents: dict[str, str]) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _command(path: str, cloud: CloudTopic, chain: tuple[str, ...], via: dict[str, str]) -> str:
+def _command(path: str, cloud: CloudTopic, chain: tuple[str, ...], via: dict[str, str],
+             from_log: dict[str, str]) -> str:
+    """The build command; ``from_log``: profiles read from the log -> the file saved ("")."""
     parts = ["rvdata build mcap", f"--input {path}", f"--lidar-topic {cloud.topic}"]
     if cloud.frame_id:
         parts.append(f"--lidar-frame {cloud.frame_id}")
-    fit = next((f for f in cloud.fits if f.fits and f.ring_order == f.profile_ring_order), None)
-    parts.append(f"--sensor {fit.name}" if fit is not None else "--sensor <profile or calibration file>")
+    fits = [f for f in cloud.fits if f.fits and f.ring_order == f.profile_ring_order]
+    own = next((f for f in fits if f.name in from_log), None)  # the unit's own calibration first
+    fit = own or next((f for f in fits if f.name not in from_log), None)
+    if own is not None:
+        parts.append(f"--sensor {from_log[own.name] or 'METADATA.json'}")
+    else:
+        parts.append(f"--sensor {fit.name}" if fit is not None
+                     else "--sensor <profile or calibration file>")
     root = chain[-1] if len(chain) > 1 else ""
     if root:
         topic = next((via[f] for f in chain if f in via), None)
@@ -316,9 +363,13 @@ def _command(path: str, cloud: CloudTopic, chain: tuple[str, ...], via: dict[str
     return " ".join(parts)
 
 
-def probe_mcap(path: str, *, sweeps: int = 3) -> ProbeReport:
+def probe_mcap(path: str, *, sweeps: int = 3, save_metadata: str | None = None) -> ProbeReport:
     """What the log at ``path`` holds (module docstring); InputError for a file that cannot
-    be read (the same checks as planning: truncation, CRCs, unknown schemas)."""
+    be read (the same checks as planning: truncation, CRCs, unknown schemas).
+
+    A log that carries its sensor's metadata JSON (ouster-ros' /ouster/metadata) has it
+    fitted with the built-ins; ``save_metadata`` writes it to that file, which the build
+    command then names as ``--sensor``."""
     import time
 
     t0 = time.perf_counter()
@@ -333,7 +384,17 @@ def probe_mcap(path: str, *, sweeps: int = 3) -> ProbeReport:
     if not cloud_ids:
         raise InputError(f"no point cloud topic (schemas {sorted(POINTCLOUD_SCHEMAS)}); topics: "
                          f"{dict(index.topics())}", path=path)
-    clouds = tuple(_cloud(index, cid, sweeps) for cid in cloud_ids)
+    found = _sensor_metadata(index)
+    saved = ""
+    if found and save_metadata:
+        from pathlib import Path
+
+        Path(save_metadata).write_text(found[0][1])
+        saved = str(save_metadata)
+    metadata = tuple((topic, spec.name, spec.height, spec.width, saved if i == 0 else "")
+                     for i, (topic, _, spec) in enumerate(found))
+    extra = {spec.name: spec for _, _, spec in found}
+    clouds = tuple(_cloud(index, cid, sweeps, extra) for cid in cloud_ids)
     families = {POINTCLOUD_SCHEMAS[c.schema] for c in clouds}
     edges, parents = _tf(index)
     poses = _pose_topics(index)
@@ -345,9 +406,10 @@ def probe_mcap(path: str, *, sweeps: int = 3) -> ProbeReport:
             parents[child] = frame
             via[child] = topic
     chains = {c.frame_id: _chain(c.frame_id, parents) for c in clouds if c.frame_id}
-    command = _command(path, best, chains.get(best.frame_id, (best.frame_id,)), via)
+    command = _command(path, best, chains.get(best.frame_id, (best.frame_id,)), via,
+                       {spec.name: (saved if i == 0 else "") for i, (_, _, spec) in enumerate(found)})
     return ProbeReport(path, "/".join(sorted(families)), round(time.perf_counter() - t0, 3),
-                       topics, clouds, tuple(edges), tuple(poses), chains, command)
+                       topics, clouds, tuple(edges), tuple(poses), chains, command, metadata)
 
 
 def format_probe(report: ProbeReport) -> str:
@@ -392,6 +454,10 @@ def format_probe(report: ProbeReport) -> str:
     for frame, chain in report.chains.items():
         lines.append(f"  chain of {frame}: " + (" <- ".join(chain) if len(chain) > 1 else
                                                  "no pose (pass --static-pose or --pose-topic)"))
+    for topic, name, h, w, saved in report.sensor_metadata:
+        lines.append(f"sensor metadata on {topic}: {name}, {h} x {w}; "
+                     + (f"saved to {saved}" if saved else
+                        "save it with `rvdata probe LOG --save-metadata METADATA.json`"))
     lines.append("build it with:")
     lines.append(f"  {report.command}")
     return "\n".join(lines)

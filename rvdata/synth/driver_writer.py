@@ -16,6 +16,9 @@ highest first) is laid out the way each driver's ``sensor_msgs/msg/PointCloud2``
   PointXYZIRT (22-byte point): x, y, z, intensity (float32), ring (uint16), time (float32 s
   since the first firing). Frame ``velodyne`` on ``/velodyne_points``.
 
+An Ouster sensor given by its metadata JSON also gets that JSON once on ``/ouster/metadata``
+(``std_msgs/msg/String``), as ouster-ros publishes it.
+
 Poses (``poses``): "tf" (map -> base_link on /tf, base_link -> sensor on /tf_static),
 "odometry" (nav_msgs/msg/Odometry map -> base_link on /odom, the static edge on
 /tf_static) or "none" (the velodyne driver alone records no poses; annotations are then
@@ -38,6 +41,7 @@ from rvdata.geometry import SE3
 from rvdata.sensors import SensorSpec
 
 PoseSource = Literal["tf", "odometry", "none"]
+METADATA_TOPIC = "/ouster/metadata"  # std_msgs/msg/String: the unit's metadata JSON (ouster-ros)
 RECEIVE_LATENCY_US = 4_000
 
 # PointField datatypes
@@ -177,7 +181,8 @@ class DriverLog:
     """One MCAP file as the driver (plus a recorder of poses) writes it."""
 
     def __init__(self, path: str, spec: SensorSpec, style: DriverStyle, *, poses: PoseSource,
-                 sweep_s: float, flip_rings: bool, chunk_size: int) -> None:
+                 sweep_s: float, flip_rings: bool, chunk_size: int,
+                 sensor_metadata: str | None = None) -> None:
         from mcap_ros2.writer import Writer
 
         from rvdata.synth import mcap_writer as mw
@@ -196,6 +201,9 @@ class DriverLog:
         self.box_schema = self.writer.register_msgdef("visualization_msgs/msg/MarkerArray",
                                                       mw.MARKERARRAY_MSGDEF)
         self.static_written = False
+        self.sensor_metadata = sensor_metadata
+        self.string_schema = self.writer.register_msgdef("std_msgs/msg/String", "string data") \
+            if sensor_metadata is not None else None
 
     def metadata(self, meta: dict[str, str]) -> None:
         self.writer.add_metadata("rvfuse", meta)
@@ -221,6 +229,10 @@ class DriverLog:
 
     def sweep(self, t_us: int, points: NDArray[np.float32]) -> None:
         mw = self.mw
+        if self.sensor_metadata is not None:  # ouster-ros latches the unit's metadata JSON
+            self.writer.write_message(METADATA_TOPIC, self.string_schema,
+                                      {"data": self.sensor_metadata}, log_time=mw._ns(t_us)[0])
+            self.sensor_metadata = None
         msg = cloud_message(points, self.spec, self.style, mw._header(t_us, self.style.frame),
                             sweep_s=self.sweep_s, flip_rings=self.flip_rings)
         self.writer.write_message(self.style.topic, self.pc_schema, msg,

@@ -382,9 +382,12 @@ def write_mcap_scene(
         if source not in ("tf", "odometry", "none"):
             raise ConfigError(f"synth poses: expected tf, odometry or none, got {source!r}")
         annotations = annotations and source != "none"  # boxes need a map frame
+        sensor_file = Path(sim.config.sensor)
+        meta = (sensor_file.read_text() if driver == "ouster" and sensor_file.suffix.lower() == ".json"
+                and sensor_file.is_file() else None)
         out: Any = DriverLog(str(tmp), sim.sensor, STYLES[driver], poses=source,
                              sweep_s=1.0 / sim.config.sweep_hz, flip_rings=flip_rings,
-                             chunk_size=chunk_size)
+                             chunk_size=chunk_size, sensor_metadata=meta)
     else:
         make: Callable[[str, int], Any] = _Foxglove if flavour == "foxglove" else _Ros2
         out = make(str(tmp), chunk_size)
