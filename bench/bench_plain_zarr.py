@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_plain_zarr [--cache CACHE] [--samples 24]
     OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_plain_zarr --trig [--cache CACHE]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_plain_zarr --facts [--cache CACHE]
 
 Without --cache a small cache is built first in a temporary folder: ``rvdata synth`` (2
 scenes x 4 s, nuScenes format) and ``rvdata build nuscenes --augmentations 1`` with the default
@@ -28,7 +29,8 @@ Every way is checked once against rvdata (the same arrays, bit for bit) before t
 per sample and store reads per sample are counted through zarr's LoggingStore. ``--trig``
 prints instead how numpy's float32 cos / sin / arctan2 compare with float64-then-round, glibc
 and numpy's own baseline (non-AVX2) code path, and what each does to the derived keys (SPEC.md
-section 5). No timing is asserted anywhere.
+section 5); ``--facts`` the checks of what augmented variants, invalid boxes, box_num_points
+and columns hold that SPEC.md sections 3 and 6 quote. No timing is asserted anywhere.
 """
 
 from __future__ import annotations
@@ -372,6 +374,66 @@ def run_trig(url: str, samples: int) -> None:
                   f"(<= {umax:.0f} ulp), max |d| / max(r, 1 m) {rel:.1e}")
 
 
+def run_facts(url: str) -> None:
+    """The checks SPEC.md sections 3 and 6 quote, over every sample of the cache (not timings)."""
+    from rvdata import open_cache
+    from rvdata.augment import augmentation_matrix
+    from rvdata.geometry.rotation import wrap_angle
+
+    cache = open_cache(url)
+    roi = float(cache.spec["config"]["roi_half_size_m"])
+    rows = cache.manifest.select(["scene", "source_frame_id", "variant"]).to_pylist()
+    variant0 = {(r["scene"], r["source_frame_id"]): i for i, r in enumerate(rows) if r["variant"] == 0}
+    n_aug = poses = moved = kept = beyond = 0
+    invalid = invalid_nonzero = count_differs = 0
+    cols: dict[int, int] = {}
+    off_two = []
+    W = cache.W
+    for i, r in enumerate(rows):
+        s = cache[i]
+        inv = ~s["box_valid"]
+        invalid += int(inv.sum())
+        invalid_nonzero += int((s["boxes"][inv] != 0).any(axis=-1).sum())
+        cells = s["cell_instance"][s["cell_instance"] >= 0]
+        count_differs += not np.array_equal(np.bincount(cells, minlength=len(s["boxes"])), s["box_num_points"])
+        th = s["features"][:, 1].astype(np.float64)
+        col = np.floor((th + np.pi) / (2 * np.pi) * W).astype(np.int64) % W
+        d = ((col - np.arange(W) + W // 2) % W - W // 2)[s["valid"]]
+        for v, c in zip(*np.unique(d, return_counts=True), strict=True):
+            cols[int(v)] = cols.get(int(v), 0) + int(c)
+        for k, h, w in zip(*np.nonzero(s["valid"] & (np.abs((col - np.arange(W) + W // 2) % W - W // 2) >= 2)),
+                           strict=True):
+            off_two.append((i, int(k), int(h), int(w), float(s["features"][k, 1, h, w]),
+                            (float(np.float32(s["features"][k, 1, h, w])) + np.pi) / (2 * np.pi) * W))
+        if r["variant"] == 0:
+            continue
+        s0 = cache[variant0[(r["scene"], r["source_frame_id"])]]
+        n_aug += 1
+        poses += s["current_SE3_sensor"].tobytes() == s0["current_SE3_sensor"].tobytes()
+        a = augmentation_matrix(s["augmentation"])
+        b = s0["boxes"].astype(np.float64)
+        m = b.copy()
+        m[..., :3] = b[..., :3] @ a[:3, :3].T + a[:3, 3]
+        m[..., 6] = wrap_angle(b[..., 6] + s["augmentation"][3])
+        m[~s0["box_valid"]] = 0.0
+        m = m.astype(np.float32)
+        m[..., 6][m[..., 6] >= np.float32(np.pi)] = -np.float32(np.pi)
+        moved += m.tobytes() == s["boxes"].tobytes()
+        kept += all(list(s[k]) == list(s0[k]) if k == "box_id" else np.array_equal(s[k], s0[k])
+                    for k in ("box_id", "box_class", "box_valid", "box_num_points"))
+        if len(s["boxes"]):
+            beyond = max(beyond, float(np.abs(s["boxes"][:, 0, :2]).max()) - roi)
+    print(f"{len(rows)} samples, {n_aug} augmented: poses = variant 0's bit for bit in {poses}; boxes = "
+          f"A(variant 0's boxes) bit for bit in {moved}; box_id, box_class, box_valid, box_num_points "
+          f"= variant 0's in {kept}; furthest t=0 centre beyond the +-{roi:g} m square: {beyond:.2f} m")
+    print(f"invalid boxes: {invalid}, of them not all zero: {invalid_nonzero}")
+    print(f"samples whose box_num_points differ from their cells per object: {count_differs}")
+    print(f"filled cells: {sum(cols.values())}; column from the stored azimuth minus the cell's column: "
+          f"{dict(sorted(cols.items()))}")
+    for i, k, h, w, az, c in off_two:
+        print(f"  off by >= 2: sample {i}, sweep {k}, row {h}, column {w}: azimuth {az!r}, c = {c:.7f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", help="an existing rvcache 3.x (default: build a small one)")
@@ -380,6 +442,7 @@ def main(argv: list[str] | None = None) -> None:
                    help="frame rows per block read (default 16 = S, the rows of one shard)")
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--trig", action="store_true", help="float32 cos/sin/atan2 figures instead")
+    p.add_argument("--facts", action="store_true", help="the checks SPEC sections 3 and 6 quote instead")
     p.add_argument("--trig-child", help=argparse.SUPPRESS)
     p.add_argument("--picks", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -390,6 +453,8 @@ def main(argv: list[str] | None = None) -> None:
         url = args.cache or build_small_cache(Path(tmp))
         if args.trig:
             run_trig(url, min(args.samples, 12))
+        elif args.facts:
+            run_facts(url)
         else:
             run_reads(url, args.samples, args.block, args.rounds)
 
