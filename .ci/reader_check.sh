@@ -19,9 +19,27 @@ work=$(mktemp -d)
 trap 'kill $(jobs -p) 2>/dev/null; rm -rf "$work"' EXIT
 start=$(date +%s)
 step() { echo "reader check: $* ($(($(date +%s) - start)) s)"; }
+quiet() { "$@" >"$work/log.txt" 2>&1 || { cat "$work/log.txt" >&2; return 1; }; }  # its output on failure
 
 step "wheel"
-"$MAIN_PY" -m pip wheel --quiet --no-deps --no-build-isolation -w "$work/wheel" . >/dev/null
+# Built by the main venv's setuptools when it meets [build-system] requires (torch needs a
+# recent one too; no download), else in pip's isolated build environment.
+isolation=--no-build-isolation
+"$MAIN_PY" - <<'EOF' || isolation=
+import importlib.metadata as md
+import sys
+import tomllib
+
+from packaging.requirements import Requirement
+
+with open("pyproject.toml", "rb") as f:
+    requires = [Requirement(r) for r in tomllib.load(f)["build-system"]["requires"]]
+try:
+    sys.exit(not all(r.specifier.contains(md.version(r.name)) for r in requires))
+except md.PackageNotFoundError:
+    sys.exit(1)
+EOF
+"$MAIN_PY" -m pip wheel --quiet --no-deps $isolation -w "$work/wheel" . >/dev/null
 wheel=$(ls "$work"/wheel/rvfuse-*.whl)
 
 step "a fresh venv with the wheel alone (installing while the main venv builds a cache)"
@@ -32,8 +50,8 @@ VPY="$work/venv/bin/python"
 pip_pid=$!
 
 step "a cache built by the main venv"
-"$MAIN_PY" -m pipelines.cli_rvdata synth "$work/data" --scenes 1 --seconds 2 --seed 3 2>/dev/null
-"$MAIN_PY" -m pipelines.cli_rvdata build nuscenes --dataroot "$work/data" --version v1.0-mini --out "$work/cache" \
+quiet "$MAIN_PY" -m pipelines.cli_rvdata synth "$work/data" --scenes 1 --seconds 2 --seed 3
+quiet "$MAIN_PY" -m pipelines.cli_rvdata build nuscenes --dataroot "$work/data" --version v1.0-mini --out "$work/cache" \
   --augmentations 1 --workers 1 --quiet
 
 step "the main venv's samples"
