@@ -5,8 +5,9 @@ prints when its extra is not installed.
 zstandard, fsspec, jsonschema): ``rvdata.open_cache``, ``rvdata validate``, ``rvdata inspect``
 and ``rvdata --help``. Every other module is imported inside the function that needs it, so a
 missing one surfaces as a ``ModuleNotFoundError`` only when that function runs. The command
-lines turn it into ``MissingExtraError`` (``extra_for``), and library code that wants to say so
-up front calls ``require``:
+lines (pipelines/cli_rvdata.py) check a command's extras before it runs (``check_command``)
+and turn a later ``ModuleNotFoundError`` into the same one line (``as_missing_extra``); library
+code that wants to say so up front calls ``require``:
 
     >>> require("nuscenes", "nuscenes.nuscenes", what="rvdata build nuscenes")  # doctest: +SKIP
     MissingExtraError: rvdata build nuscenes needs the nuscenes extra: pip install 'rvfuse[nuscenes]'
