@@ -387,6 +387,7 @@ def run_facts(url: str) -> None:
     n_aug = poses = moved = kept = beyond = 0
     invalid = invalid_nonzero = count_differs = 0
     cols: dict[int, int] = {}
+    at_boundary = 0  # off by one within 1e-4 column of a column boundary (float32 rounding)
     off_two = []
     W = cache.W
     for i, r in enumerate(rows):
@@ -397,8 +398,11 @@ def run_facts(url: str) -> None:
         cells = s["cell_instance"][s["cell_instance"] >= 0]
         count_differs += not np.array_equal(np.bincount(cells, minlength=len(s["boxes"])), s["box_num_points"])
         th = s["features"][:, 1].astype(np.float64)
-        col = np.floor((th + np.pi) / (2 * np.pi) * W).astype(np.int64) % W
+        c = (th + np.pi) / (2 * np.pi) * W
+        col = np.floor(c).astype(np.int64) % W
         d = ((col - np.arange(W) + W // 2) % W - W // 2)[s["valid"]]
+        near = (np.abs(c - np.round(c)) < 1e-4)[s["valid"]]
+        at_boundary += int(((np.abs(d) == 1) & near).sum())
         for v, c in zip(*np.unique(d, return_counts=True), strict=True):
             cols[int(v)] = cols.get(int(v), 0) + int(c)
         for k, h, w in zip(*np.nonzero(s["valid"] & (np.abs((col - np.arange(W) + W // 2) % W - W // 2) >= 2)),
@@ -429,7 +433,8 @@ def run_facts(url: str) -> None:
     print(f"invalid boxes: {invalid}, of them not all zero: {invalid_nonzero}")
     print(f"samples whose box_num_points differ from their cells per object: {count_differs}")
     print(f"filled cells: {sum(cols.values())}; column from the stored azimuth minus the cell's column: "
-          f"{dict(sorted(cols.items()))}")
+          f"{dict(sorted(cols.items()))}; of those off by one, {at_boundary} lie within 1e-4 "
+          f"column of a boundary (the rest: neighbour columns)")
     for i, k, h, w, az, c in off_two:
         print(f"  off by >= 2: sample {i}, sweep {k}, row {h}, column {w}: azimuth {az!r}, c = {c:.7f}")
 
