@@ -39,13 +39,17 @@ try:
 except md.PackageNotFoundError:
     sys.exit(1)
 EOF
-"$MAIN_PY" -m pip wheel --quiet --no-deps $isolation -w "$work/wheel" . >/dev/null
+# From the tracked files only, in a folder of its own: a build/ left by an earlier build would
+# lend the wheel files its package data no longer names (links kept: rvdata/_schemas).
+mkdir "$work/src"
+git ls-files -z | tar --null --ignore-failed-read -T - -cf - | tar -xf - -C "$work/src"
+"$MAIN_PY" -m pip wheel --quiet --no-deps $isolation -w "$work/wheel" "$work/src" >/dev/null
 wheel=$(ls "$work"/wheel/rvfuse-*.whl)
 
 step "a fresh venv with the wheel alone (installing while the main venv builds a cache)"
 "$BASE_PY" -m venv --without-pip "$work/venv"  # the main venv's pip installs into it (--python)
 VPY="$work/venv/bin/python"
-"$MAIN_PY" -m pip --python "$VPY" install --quiet --disable-pip-version-check "$wheel" \
+"$MAIN_PY" -m pip --python "$VPY" install --quiet --disable-pip-version-check --no-compile "$wheel" \
   'numpy>=2' pyarrow --upgrade >"$work/pip.log" 2>&1 &
 pip_pid=$!
 
@@ -89,8 +93,19 @@ if found:
     sys.exit(f"reader check: the core install brought {found}")
 EOF
 
-step "read, compare bit for bit, validate, inspect (numpy 2, newest pyarrow)"
 cd "$work"  # the repository is not on this venv's path: rvdata is the wheel's
+bin="$work/venv/bin"
+checks=(  # the commands of the extras it lacks, run while it reads
+  "nuscenes|$bin/rvdata build nuscenes --dataroot $work/data --out $work/no-cache"
+  "mcap|$bin/rvdata synth $work/no-mcap --format mcap-foxglove"
+  "plot|$bin/rvdata render $work/cache --out $work/no-render.png"
+  "train|$bin/rvmodel --help"
+)
+for i in "${!checks[@]}"; do
+  ( rc=0; ${checks[$i]#*|} >"$work/extra$i.txt" 2>&1 || rc=$?; echo "$rc" >"$work/extra$i.rc" ) &
+done
+
+step "read, compare bit for bit, validate, inspect (numpy 2, newest pyarrow)"
 "$VPY" - "$work/cache" "$work/reference.npz" <<'EOF'
 import sys
 
@@ -136,17 +151,7 @@ head -3 "$work/inspect.txt" | sed 's/^/  /'
 "$work/venv/bin/rvdata" --help >/dev/null
 
 step "the extras' commands name their extra"
-bin="$work/venv/bin"
-checks=(
-  "nuscenes|$bin/rvdata build nuscenes --dataroot $work/data --out $work/no-cache"
-  "mcap|$bin/rvdata synth $work/no-mcap --format mcap-foxglove"
-  "plot|$bin/rvdata render $work/cache --out $work/no-render.png"
-  "train|$bin/rvmodel --help"
-)
-for i in "${!checks[@]}"; do  # at once: each is an interpreter start
-  ( rc=0; ${checks[$i]#*|} >"$work/extra$i.txt" 2>&1 || rc=$?; echo "$rc" >"$work/extra$i.rc" ) &
-done
-wait
+wait  # the checks started above
 for i in "${!checks[@]}"; do  # exit 2 and one line naming the extra
   extra=${checks[$i]%%|*} out=$(cat "$work/extra$i.txt") rc=$(cat "$work/extra$i.rc")
   if [[ $rc -ne 2 || $(wc -l <"$work/extra$i.txt") -ne 1 || $out != *"pip install 'rvfuse[$extra]'"* ]]; then
