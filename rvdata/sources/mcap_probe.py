@@ -233,7 +233,7 @@ def _sensor_metadata(index: McapIndex) -> list[tuple[str, str, Any]]:
         text = str(first[0][1].data)
         try:
             spec = profile_from_ouster_json(text, source=f"{index.path}: topic {ch.topic}",
-                                            default_name=f"{ch.topic} metadata")
+                                            default_name=ch.topic.strip("/").replace("/", "_"))
         except ConfigError as e:
             logger.info("%s", e)
             continue

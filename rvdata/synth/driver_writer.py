@@ -58,7 +58,8 @@ class DriverStyle:
     datatypes: dict[str, int]  # field -> PointField datatype
 
     def fields(self) -> list[dict[str, Any]]:
-        return [{"name": n, "offset": int(self.dtype.fields[n][1]), "datatype": self.datatypes[n],
+        layout: dict[str, Any] = dict(self.dtype.fields or {})
+        return [{"name": n, "offset": int(layout[n][1]), "datatype": self.datatypes[n],
                  "count": 1} for n in self.dtype.names or ()]
 
 
@@ -222,14 +223,14 @@ class DriverLog:
             self.writer.write_message("/tf", self.tf_schema, {"transforms": [
                 {"header": mw._header(t_us, "map"), "child_frame_id": "base_link",
                  "transform": mw._ros_pose(global_SE3_ego)}]}, log_time=t_ns)
-        else:
+        elif self.odom_schema is not None:
             self.writer.write_message("/odom", self.odom_schema, odometry_message(
                 mw._header(t_us, "map"), "base_link", mw._ros_pose(global_SE3_ego)),
                 log_time=t_ns)
 
     def sweep(self, t_us: int, points: NDArray[np.float32]) -> None:
         mw = self.mw
-        if self.sensor_metadata is not None:  # ouster-ros latches the unit's metadata JSON
+        if self.sensor_metadata is not None and self.string_schema is not None:  # latched, once
             self.writer.write_message(METADATA_TOPIC, self.string_schema,
                                       {"data": self.sensor_metadata}, log_time=mw._ns(t_us)[0])
             self.sensor_metadata = None
