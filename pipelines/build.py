@@ -357,6 +357,7 @@ def build_nuscenes(
     config_path: str | Path | None = None,
     seed: int | None = None,
     augmentations: int | None = None,
+    sensor: str | None = None,
     engine: EngineName = "local",
     workers: int | None = None,
     ray_address: str | None = None,
@@ -365,10 +366,13 @@ def build_nuscenes(
     quiet: bool = False,
     break_lease: bool = False,
 ) -> BuildReport:
-    """Build a cache from a nuScenes-format dataset (what `rvdata build nuscenes` runs)."""
+    """Build a cache from a nuScenes-format dataset (what `rvdata build nuscenes` runs).
+    ``sensor``: a profile name or file (rvdata.sensors.resolve_sensor) instead of [build] sensor."""
     options = BuildOptions(out=out, engine=engine, workers=workers, ray_address=ray_address,
                            append=append, force=force, quiet=quiet, break_lease=break_lease)
     config = resolve_config(config_path, seed=seed, augmentations=augmentations)
+    if sensor is not None:
+        config = config.with_sensor(sensor)
     root = Path(dataroot)
     if not (root / version).is_dir():
         raise ConfigError(f"{root}: no nuScenes tables for version {version!r} "

@@ -21,7 +21,7 @@ import traceback
 from rvdata.errors import ConfigError, RVDataError
 from rvdata.extras import MissingExtraError, as_missing_extra, check_command
 
-COMMANDS = ("synth", "build", "validate", "inspect", "render", "gc")
+COMMANDS = ("synth", "build", "probe", "sensors", "validate", "inspect", "render", "gc")
 
 
 def build_parser(prog: str, commands: tuple[str, ...], package: str) -> argparse.ArgumentParser:

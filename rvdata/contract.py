@@ -26,7 +26,7 @@ import numpy as np
 from rvdata.errors import SchemaError
 
 FORMAT_NAME = "rvcache"
-FORMAT_VERSION = "3.0.0"  # 3.0: sweep table + frame table, each sweep stored once (CHANGELOG)
+FORMAT_VERSION = "3.1.0"  # 3.0: sweep table + frame table, each sweep stored once; 3.1: the sensor profile whole (CHANGELOG)
 
 FEATURE_CHANNELS = (
     "range_m",

@@ -21,6 +21,21 @@ still empty, and several points trying one cell go to the smallest r (ties: the 
 point index). One pass per side: all first tries, then all second tries. A moved point
 keeps its own r / theta / phi: its column is then off by one from its azimuth.
 
+Ordered columns (``native_collisions = "ordered"``): every row that has a loser (a point,
+in FOV and range, that lost its cell) is laid out again, so that it keeps all its points
+(at most W: beyond that its farthest losers are dropped) in distinct columns in azimuth
+order, each as near its own column as that order allows. Sort the row's points by (exact
+column coordinate c = (theta + pi) / (2 pi) * W, point index) and cut the circle in the
+middle of the largest gap between consecutive c (unwrapping the points after it by + W):
+points j = 0..n-1, targets t_j = floor(c_j) - j. y = floor(f + 0.5) of f, the
+least-squares non-decreasing fit of t (isotonic regression, pool-adjacent-violators); the
+point's column is (clip(y_j, L, L + W - n) + j) mod W, where L = y_0 when y_{n-1} - y_0 <=
+W - n (the row fits around the circle as it is), else L = floor(median(y) - (W - n) / 2).
+Where a row's columns already differ this leaves every point in its own column; a cluster
+of points in one column spreads over the free columns around it, the points between
+shifting along. A moved point keeps its own r / theta / phi. ``num_moved`` counts the
+kept points not in their azimuth's column.
+
 All geometry is evaluated in float64 (the semantics above are defined in float64; float64
 sqrt/atan2 are cheap here, the cost of a projection is memory traffic), with the
 temporaries reused in place: a 35k-point sweep used to spend more time in page faults of
@@ -73,7 +88,7 @@ class CellWinners:
     num_nonfinite: int  # input points dropped: a non-finite coordinate
     num_too_close: int  # ... r < min_range_m
     num_out_of_fov: int  # ... beyond the vertical field (nearest-elevation rows only)
-    num_moved: int  # losers of a cell that won a free neighbour column (neighbour rule)
+    num_moved: int  # kept points not in their azimuth's column (neighbour / ordered rules)
     point_cell: NDArray[np.int64] | None  # (N,) flat cell of every input point, -1 if dropped
     r: NDArray[np.float64]  # (n,)
     theta: NDArray[np.float64]  # (n,)
@@ -218,15 +233,17 @@ def project_winners(
     with_point_cell: bool = False,
     rows: NDArray[np.int64] | None = None,
     neighbour: bool = False,
+    ordered: bool = False,
 ) -> CellWinners:
     """Project (N, >=3) points, given in the viewpoint's frame: the winner of every filled cell.
     ``rows`` (N,): laser rows, -1 where the point has none; ``neighbour``: losers move to a
-    free neighbour column (both in the module docstring)."""
+    free neighbour column; ``ordered``: rows with losers are laid out again in azimuth order
+    (all in the module docstring)."""
     p = np.asarray(points_xyz)
     if p.ndim != 2 or p.shape[1] < 3:
         raise ValueError(f"points must be (N, 3), got {p.shape}")
     return project_coords(p[:, 0], p[:, 1], p[:, 2], spec, min_range_m=min_range_m,
-                          with_point_cell=with_point_cell, rows=rows, neighbour=neighbour)
+                          with_point_cell=with_point_cell, rows=rows, neighbour=neighbour, ordered=ordered)
 
 
 def project_coords(
@@ -239,8 +256,11 @@ def project_coords(
     with_point_cell: bool = False,
     rows: NDArray[np.int64] | None = None,
     neighbour: bool = False,
+    ordered: bool = False,
 ) -> CellWinners:
     """As project_winners, for points given as three (N,) coordinate arrays (any float dtype)."""
+    if neighbour and ordered:
+        raise ValueError("neighbour and ordered exclude each other")
     h, w = spec.shape
     P = h * w
     n = len(x_m)
@@ -309,6 +329,12 @@ def project_coords(
             winners = best_i[cells]
             if point_cell is not None:
                 point_cell[best_i[moved_to]] = moved_to
+    if ordered and _ordered_columns(cell, r, theta, keep, winners, best_i, h, w):
+        cells = np.flatnonzero(best_i[:P] != _NO_POINT)
+        winners = best_i[cells]
+        num_moved = int(np.count_nonzero(cell[winners] != cells))
+        if point_cell is not None:
+            point_cell[winners] = cells
     return CellWinners(
         shape=(h, w),
         cells=cells,
@@ -362,6 +388,81 @@ def _neighbour_columns(
             if losers.size == 0:
                 break
     return np.concatenate(won) if won else np.zeros(0, np.int64)
+
+
+def _ordered_columns(
+    cell: NDArray[np.int64],
+    r: NDArray[np.float64],
+    theta: NDArray[np.float64],
+    keep: NDArray[np.bool_],
+    winners: NDArray[np.int64],
+    best_i: NDArray[np.int64],
+    h: int,
+    w: int,
+) -> bool:
+    """The ordered-columns rule (module docstring) on the winners in best_i (updated in
+    place) -> whether a row was laid out again. All rows at once: one isotonic regression
+    over the rows' targets, each row offset by 4 W so that no pool crosses rows."""
+    from scipy.optimize import isotonic_regression
+
+    lost = keep.copy()
+    lost[winners] = False
+    if not lost.any():
+        return False
+    redo = np.zeros(h, bool)
+    redo[cell[lost] // w] = True
+    kept = np.flatnonzero(keep)
+    kept = kept[redo[cell[kept] // w]]
+    row = cell[kept] // w
+    coord = (theta[kept] + np.pi) * (w / (2.0 * np.pi))
+    np.putmask(coord, coord >= w, coord - w)
+    order = np.argsort(row * float(w) + coord, kind="stable")  # by row, then c, then point index
+    pts, row, coord = kept[order], row[order], coord[order]
+    counts = np.bincount(row, minlength=h)
+    if counts.max() > w:  # more points than columns: drop the row's farthest losers
+        excess = np.flatnonzero(counts > w)
+        drop = np.zeros(len(pts), bool)
+        for rr in excess.tolist():
+            at = np.flatnonzero((row == rr) & lost[pts])
+            far = at[np.lexsort((-pts[at], -r[pts[at]]))][: counts[rr] - w]
+            drop[far] = True
+        pts, row, coord = pts[~drop], row[~drop], coord[~drop]
+        counts = np.bincount(row, minlength=h)
+    rows_done = np.flatnonzero(counts)
+    n = counts[rows_done]
+    starts = np.r_[0, np.cumsum(n)[:-1]]
+    n_rep = np.repeat(n, n)
+    start_rep = np.repeat(starts, n)
+    local = np.arange(len(pts)) - start_rep
+    # the gap after each point (the row's last point: around the circle to its first)
+    nxt = np.r_[coord[1:], 0.0]
+    ends = starts + n - 1
+    nxt[ends] = coord[starts] + w
+    gap = nxt - coord
+    gmax = np.maximum.reduceat(gap, starts)
+    at_max = np.flatnonzero(gap == np.repeat(gmax, n))
+    cut = at_max[np.searchsorted(at_max, starts)] - starts  # the point before each row's largest gap
+    cut_rep = np.repeat(cut, n)
+    dest = start_rep + (local - cut_rep - 1) % n_rep  # rotate: the first point follows the gap
+    unwrapped = coord + np.where(local <= cut_rep, float(w), 0.0)
+    pts2 = np.empty_like(pts)
+    c2 = np.empty_like(coord)
+    pts2[dest] = pts
+    c2[dest] = unwrapped
+    band = np.repeat(np.arange(len(n), dtype=np.float64) * (4.0 * w), n)  # rows apart
+    target = np.floor(c2) - local + band
+    y = np.floor(isotonic_regression(target).x - band + 0.5)  # non-decreasing in each row
+    # around the circle the columns must span at most W: y_last - y_first <= W - n; a row
+    # whose fit spans more is clipped into the window of that width centred on its median
+    span = w - n
+    first, last, median = y[starts], y[ends], y[starts + (n - 1) // 2]
+    low = np.where(last - first <= span, first, np.floor(median - span / 2))
+    low_rep = np.repeat(low, n)
+    col = (np.clip(y, low_rep, low_rep + np.repeat(span, n)).astype(np.int64) + local) % w
+    occ = best_i[: h * w].reshape(h, w)  # a view: writes land in best_i
+    occ[rows_done] = _NO_POINT
+    occ[np.repeat(rows_done, n), col] = pts2
+    return True
 
 
 def project(

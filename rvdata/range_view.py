@@ -47,9 +47,14 @@ from rvdata.frames import Frame
 from rvdata.geometry.boxes import boxes_bev_polygons
 from rvdata.native_loss import NativeLoss
 from rvdata.projection import CellWinners, project_coords, project_winners
+from rvdata.rings import ring_agreement
 from rvdata.sensors import SensorSpec
 
 logger = logging.getLogger(__name__)
+
+# A sweep with fewer returns (points >= min range) is too small to judge a profile by: the
+# native_min_kept_fraction floor applies to sweeps with at least this many.
+FLOOR_MIN_RETURNS = 1000
 
 
 @dataclass(frozen=True)
@@ -85,13 +90,26 @@ def laser_rows(points_sensor: NDArray[np.float32], spec: SensorSpec) -> NDArray[
 def native_image(points_sensor: NDArray[np.float32], spec: SensorSpec, *, moved: bool = False) -> SweepImage:
     """(N, 5) raw rows of a sweep in its own frame -> its native range image (rows by the
     spec's native_rows rule; ``moved`` points, as an augmented sweep's, by nearest elevation;
-    cell losers by the spec's native_collisions rule, augmented sweeps included)."""
+    cell losers by the spec's native_collisions rule, augmented sweeps included). A sweep
+    whose laser rows are used has its rings checked against its points first
+    (rvdata.rings): ValueError naming the ring and both elevations when one disagrees."""
     use_laser = spec.native_rows == "laser" and not moved
+    agreement = None
+    if use_laser and not np.isnan(points_sensor[:, 4]).all():
+        agreement = ring_agreement(spec, points_sensor, points_sensor[:, 4])
+        if not agreement.ok:
+            raise ValueError(agreement.describe())
     rows = laser_rows(points_sensor, spec) if use_laser else None
-    wins = project_winners(points_sensor, spec, rows=rows, neighbour=spec.native_collisions == "neighbour")
+    wins = project_winners(points_sensor, spec, rows=rows, neighbour=spec.native_collisions == "neighbour",
+                           ordered=spec.native_collisions == "ordered")
     r32 = wins.r.astype(np.float32)
     th32 = wins.theta.astype(np.float32)
     ph32 = wins.phi.astype(np.float32)
+    laser_won = 0 if rows is None else int(np.count_nonzero(rows[wins.winners] >= 0))
+    verified = 0
+    if agreement is not None and agreement.agreeing:
+        won_rings = points_sensor[wins.winners, 4]
+        verified = int(np.count_nonzero(np.isin(won_rings, np.asarray(agreement.agreeing, np.float32))))
     return SweepImage(
         point_index=wins.paint(wins.winners, np.int32, -1),
         range_m=wins.paint(r32, np.float32),
@@ -105,12 +123,18 @@ def native_image(points_sensor: NDArray[np.float32], spec: SensorSpec, *, moved:
         loss=NativeLoss(
             points=len(points_sensor),
             kept=len(wins.cells),
-            laser_rows=0 if rows is None else int(np.count_nonzero(rows[wins.winners] >= 0)),
+            laser_rows=laser_won,
             dropped_nonfinite=wins.num_nonfinite,
             dropped_too_close=wins.num_too_close,
             dropped_out_of_fov=wins.num_out_of_fov,
             dropped_collision=wins.num_kept - len(wins.cells),
             moved_to_neighbour=wins.num_moved,
+            laser_rows_verified=verified,
+            rings_recorded=0 if agreement is None else agreement.rings_recorded,
+            rings_measured=0 if agreement is None else agreement.rings_measured,
+            rings_agree=0 if agreement is None else agreement.rings_agree,
+            rings_close=0 if agreement is None else agreement.rings_close,
+            ring_worst_error_deg=0.0 if agreement is None else agreement.worst_error_deg,
         ),
     )
 
@@ -256,6 +280,11 @@ class BuilderStats:
     native_dropped_out_of_fov: int = 0
     native_dropped_collision: int = 0
     native_moved_to_neighbour: int = 0
+    native_laser_rows_verified: int = 0
+    native_rings_measured: int = 0  # summed over sweeps
+    native_rings_agree: int = 0
+    native_rings_close: int = 0
+    native_ring_worst_error_deg: float = 0.0  # the worst measured ring of any sweep
     native_worst_kept_fraction: float = 1.0  # lowest kept / points >= min_range_m of a sweep
 
     def count_native(self, loss: NativeLoss) -> None:
@@ -268,6 +297,11 @@ class BuilderStats:
         self.native_dropped_out_of_fov += loss.dropped_out_of_fov
         self.native_dropped_collision += loss.dropped_collision
         self.native_moved_to_neighbour += loss.moved_to_neighbour
+        self.native_laser_rows_verified += loss.laser_rows_verified
+        self.native_rings_measured += loss.rings_measured
+        self.native_rings_agree += loss.rings_agree
+        self.native_rings_close += loss.rings_close
+        self.native_ring_worst_error_deg = max(self.native_ring_worst_error_deg, loss.ring_worst_error_deg)
         self.native_worst_kept_fraction = min(self.native_worst_kept_fraction, loss.kept_fraction_of_returns)
 
     def native_counters(self) -> dict[str, float]:
@@ -333,6 +367,16 @@ class SampleBuilder:
                              f"(t = {int(frame.sweep_timestamps_us[k])} us): {e}", scene=frame.scene) from None
         self.stats.native_computed += 1
         if not moved:
+            floor = self.config.native_min_kept_fraction
+            returns = img.loss.points - img.loss.dropped_nonfinite - img.loss.dropped_too_close
+            if returns >= FLOOR_MIN_RETURNS and img.loss.kept_fraction_of_returns < floor:
+                spec = self.spec
+                raise InputError(
+                    f"frame {frame.source_frame_id}, sweep {frame.sweep_indices[k]}: the native image keeps "
+                    f"{img.loss.kept_fraction_of_returns:.2%} of the points >= {spec.min_range_m:g} m, below "
+                    f"the floor {floor:.0%} (sensor {spec.name!r}, {spec.height} x {spec.width}, "
+                    f"native_collisions {spec.native_collisions!r}): the profile does not fit this sensor's sweeps",
+                    scene=frame.scene)
             if frame.scene != self._counted_scene:  # scenes come one after another
                 self._counted.clear()
                 self._counted_scene = frame.scene

@@ -42,7 +42,7 @@ _PROFILE_KEYS = {"name", "width", "min_range_m", "native_rows", "native_collisio
                  "ring_rows", "elevations_deg", "azimuth_offsets_deg", "beam_origin_m",
                  "beam_origin_z_m", "lasers", "calibration"}
 _LASER_KEYS = {"elevation_deg", "ring", "azimuth_offset_deg", "origin_z_m"}
-FILE_DEFAULTS = {"native_rows": "laser", "native_collisions": "nearest", "min_range_m": 1.0}
+FILE_DEFAULTS = {"native_rows": "laser", "native_collisions": "ordered", "min_range_m": 1.0}
 
 
 def spec_from_lasers(
@@ -271,8 +271,9 @@ def profile_from_velodyne_yaml(text: str, *, source: str, default_name: str) -> 
             missing = sorted(set(range(n)) - set(by_id))
             raise ConfigError(f"num_lasers is {n} but laser_id {missing[0]} is missing")
         ids = list(range(n))
-        vert = [math.degrees(float(by_id[i]["vert_correction"])) for i in ids]
-        rot = [math.degrees(float(by_id[i].get("rot_correction", 0.0))) for i in ids]
+        # degrees to 1e-9 (radians -> degrees leaves 14.999999999999998 for 15)
+        vert = [round(math.degrees(float(by_id[i]["vert_correction"])), 9) for i in ids]
+        rot = [round(math.degrees(float(by_id[i].get("rot_correction", 0.0))), 9) for i in ids]
         vo = [float(by_id[i].get("vert_offset_correction", 0.0)) * math.cos(math.radians(v))
               for i, v in zip(ids, vert, strict=True)]
         ring_of = sorted(ids, key=lambda i: (vert[i], i))  # ring r -> laser id (driver rule)

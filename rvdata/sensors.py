@@ -15,8 +15,9 @@ that fired the point where the sweep records it, nearest elevation for points wi
 ``"elevation"`` = nearest elevation for every point (rvcache 1.x). Moved points (warps,
 current maps, augmented sweeps) always use nearest elevation. ``native_collisions`` says
 what happens to a native point that loses its cell: ``"drop"`` (rvcache 1.x),
-``"neighbour"``: it moves to the nearer free neighbour column of its row, or ``"nearest"``:
-it moves to the nearest free column of its row (rvdata.projection). A spec read from JSON
+``"neighbour"``: it moves to the nearer free neighbour column of its row, or ``"ordered"``:
+each row's points keep their azimuth order in distinct columns, each as near its own as that
+order allows (rvdata.projection). A spec read from JSON
 without these keys is a 1.x spec; without the 3.1 keys (ring order, azimuth offsets, beam
 origin) it has the defaults below, which are what every earlier cache meant.
 """
@@ -36,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from rvdata.errors import ConfigError
 
 NativeRows = Literal["laser", "elevation"]
-NativeCollisions = Literal["drop", "neighbour", "nearest"]
+NativeCollisions = Literal["drop", "neighbour", "ordered"]
 RingOrder = Literal["lowest_first", "highest_first", "table"]
 
 RING_ORDERS = ("lowest_first", "highest_first", "table")
@@ -94,9 +95,9 @@ class SensorSpec:
         if self.native_rows not in ("laser", "elevation"):
             raise ConfigError(f"sensor {n!r}: native_rows must be 'laser' or 'elevation', "
                               f"got {self.native_rows!r}")
-        if self.native_collisions not in ("drop", "neighbour", "nearest"):
+        if self.native_collisions not in ("drop", "neighbour", "ordered"):
             raise ConfigError(f"sensor {n!r}: native_collisions must be 'drop', 'neighbour' or "
-                              f"'nearest', got {self.native_collisions!r}")
+                              f"'ordered', got {self.native_collisions!r}")
         if self.ring_order not in RING_ORDERS:
             raise ConfigError(f"sensor {n!r}: ring_order must be one of {', '.join(RING_ORDERS)}, "
                               f"got {self.ring_order!r}")
@@ -290,3 +291,29 @@ def _text(path: Path, raw: bytes) -> str:
         return raw.decode("utf-8")
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: sensor file is not UTF-8 text") from None
+
+
+def describe_profiles(names_or_paths: list[str] | None = None) -> list[dict[str, Any]]:
+    """One row per profile (the built-ins when none are named): name, H, W, vertical field
+    of view, ring order, columns rule, source."""
+    specs = ([(n, PROFILES[n], "built-in") for n in sorted(PROFILES)] if not names_or_paths
+             else [(n, resolve_sensor(n), "built-in" if n in PROFILES else "file") for n in names_or_paths])
+    rows = []
+    for given, spec, kind in specs:
+        top, bottom = spec.vertical_fov_deg
+        rows.append({"name": spec.name, "given": given, "source": kind, "H": spec.height, "W": spec.width,
+                     "fov_up_deg": top, "fov_down_deg": bottom, "ring_order": spec.ring_order,
+                     "native_collisions": spec.native_collisions, "min_range_m": spec.min_range_m})
+    return rows
+
+
+def profiles_text(rows: list[dict[str, Any]]) -> str:
+    """describe_profiles' rows as an aligned table."""
+    head = f"{'profile':<22} {'H x W':>10}  {'vertical field of view':<26} {'ring 0':<8} columns"
+    lines = [head]
+    for r in rows:
+        fov = f"{r['fov_up_deg']:+.2f} to {r['fov_down_deg']:+.2f} deg ({r['fov_up_deg'] - r['fov_down_deg']:.1f})"
+        ring0 = {"lowest_first": "lowest", "highest_first": "top"}.get(r["ring_order"], "table")
+        name = r["name"] if r["source"] == "built-in" else f"{r['name']} [{r['given']}]"
+        lines.append(f"{name:<22} {str(r['H']) + ' x ' + str(r['W']):>10}  {fov:<26} {ring0:<8} {r['native_collisions']}")
+    return "\n".join(lines)

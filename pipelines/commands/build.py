@@ -1,7 +1,8 @@
 """`rvdata build SOURCE ...`: convert logs into an rvcache (pipelines/build.py does the work).
 
     rvdata build nuscenes --dataroot DIR --version v1.0-mini [--split mini_train | --scenes a,b]
-        --out CACHE [--config pipelines/configs/nuscenes.toml] [--augmentations N] [--seed S]
+        --out CACHE [--config pipelines/configs/nuscenes.toml] [--sensor NAME|FILE]
+        [--augmentations N] [--seed S]
         [--workers N] [--engine local|ray] [--ray-address ADDR] [--append] [--force] [--quiet]
     rvdata build mcap --input FILE_OR_DIR... [--flavour foxglove|ros2] [--split NAME]
         [--lidar-topic T] [--lidar-frame F] [--map-frame F] [--num-sweeps K]
@@ -42,6 +43,9 @@ def add_build_arguments(p: argparse.ArgumentParser, *, default_config: str) -> N
                    help="augmented variants per frame besides the identity (default: config)")
     p.add_argument("--seed", type=_non_negative_int, default=None,
                    help="augmentation seed (default: config)")
+    p.add_argument("--sensor", default=None, metavar="NAME|FILE",
+                   help="sensor profile: a built-in name (`rvdata sensors`), a TOML profile, an Ouster "
+                        "metadata .json or a Velodyne calibration .yaml (default: [build] sensor)")
     p.add_argument("--workers", type=_positive_int, default=None,
                    help=f"parallel tasks (default: the core count, {default_workers()} here)")
     p.add_argument("--engine", choices=("local", "ray"), default="local",
@@ -76,7 +80,7 @@ def _run_nuscenes(args: argparse.Namespace) -> int:
 
     report = build_nuscenes(
         args.dataroot, args.version, out=args.out, split=args.split, scenes=args.scenes,
-        config_path=args.config, seed=args.seed, augmentations=args.augmentations,
+        config_path=args.config, seed=args.seed, augmentations=args.augmentations, sensor=args.sensor,
         engine=args.engine, workers=args.workers, ray_address=args.ray_address,
         append=args.append, force=args.force, quiet=args.quiet, break_lease=args.break_lease,
     )
@@ -119,7 +123,7 @@ def _run_mcap(args: argparse.Namespace) -> int:
         args.input, out=args.out, flavour=args.flavour, split=args.split, slice_s=args.slice_s,
         lidar_topic=args.lidar_topic, lidar_frame=args.lidar_frame, map_frame=args.map_frame,
         pose_topic=args.pose_topic, static_pose=args.static_pose, num_sweeps=args.num_sweeps,
-        config_path=args.config, seed=args.seed, augmentations=args.augmentations,
+        config_path=args.config, seed=args.seed, augmentations=args.augmentations, sensor=args.sensor,
         engine=args.engine, workers=args.workers, ray_address=args.ray_address,
         append=args.append, force=args.force, quiet=args.quiet, break_lease=args.break_lease,
     )

@@ -11,7 +11,11 @@ Like a real nuScenes LIDAR_TOP sweep (measured on v1.0-mini, see tests/rvdata/te
 every firing is written, 32 points per firing in firing order, no-returns included (the
 ray's optical centre, within 1 m of the origin, intensity 0; rays blocked by the ego's own
 body are no-returns too); the number of firings varies by a few from sweep to sweep and
-their azimuths jitter; each laser's optical centre sits a few centimetres above or below
+their azimuths jitter; within a firing the lasers fire one after another (the HDL-32E fires
+its 32 lasers 1.152 us apart in a 46.08 us cycle, in laser-id order, which interleaves the
+lower and the upper half of the beams), so each laser's points sit at its own azimuth offset,
+and each shot's timing jitters on its own (``LaserOptics.shot_jitter_steps``), so two shots
+of a laser now and then land in one azimuth column as on real sweeps; each laser's optical centre sits a few centimetres above or below
 the frame origin and its true elevation is a fraction of a degree off the nominal one
 (``LaserOptics``), so near points lie off their laser's nominal elevation as seen from the
 origin (the parallax that makes nearest-elevation rows misplace them).
@@ -34,6 +38,11 @@ EGO = -2
 NO_HIT = -3
 STRUCTURE = -4
 
+# Each shot's own timing jitter on the synthetic HDL-32E, in firing steps: with it the
+# "neighbour" collision rule keeps ~97.5% of a sweep's points >= 1 m, as it keeps 97.8% of
+# real nuScenes sweeps' (18 sweeps of v1.0-mini); without it 99.5%.
+SHOT_JITTER_STEPS = 0.2
+
 
 @dataclass(frozen=True)
 class CastBoxes:
@@ -54,13 +63,20 @@ class LaserOptics:
     each beam's optical centre above the sensor frame's origin along its z axis;
     elevation_offset_rad (H,) each beam's true elevation minus the spec's nominal one
     (calibration); firings vary per sweep uniformly by +- firing_spread around the nominal
-    count; each firing's azimuth gets normal noise of azimuth_jitter_steps firing steps.
+    count; each firing's azimuth gets normal noise of azimuth_jitter_steps firing steps;
+    azimuth_offset_rad (H,) or None: each beam's azimuth offset (rad; a vendor's staggered
+    beams); firing_offset_steps (H,) or None: each beam's shot time within its firing, in
+    firing steps (lasers that fire one after another); each shot (beam x firing) gets normal
+    noise of shot_jitter_steps firing steps on top.
     ``ideal`` is a textbook sensor."""
 
     optical_z_m: NDArray[np.float64]
     elevation_offset_rad: NDArray[np.float64]
     firing_spread: int = 0
     azimuth_jitter_steps: float = 0.0
+    azimuth_offset_rad: NDArray[np.float64] | None = None  # (H,) each beam's azimuth minus its firing's
+    firing_offset_steps: NDArray[np.float64] | None = None  # (H,) each beam's shot time in its firing, in steps
+    shot_jitter_steps: float = 0.0  # std of each shot's own azimuth noise, in firing steps
 
     @staticmethod
     def ideal(height: int) -> LaserOptics:
@@ -68,19 +84,37 @@ class LaserOptics:
 
     @staticmethod
     def spread(height: int, offset_m: float, elevation_error_deg: float, *, block_error_deg: float = 0.5,
-               firing_spread: int = 1, azimuth_jitter_steps: float = 0.05) -> LaserOptics:
+               firing_spread: int = 1, azimuth_jitter_steps: float = 0.05,
+               shot_jitter_steps: float = SHOT_JITTER_STEPS) -> LaserOptics:
         """A smooth calibration over the beams, so that neighbouring lasers shift alike (as on
         real sweeps, where nearest-elevation rows misplace many points but lose few to
         collisions): optical centres from -offset_m (highest beam) to +offset_m (lowest),
         true elevations from -elevation_error_deg to +elevation_error_deg off nominal, plus
         block_error_deg on the block of beams at rows H/2 .. H/2 + 5H/32 (rows 16-20 of 32),
-        whose ground points at 6-10 m then leave their nominal row."""
+        whose ground points at 6-10 m then leave their nominal row. The lasers fire in the
+        HDL-32E's order (``firing_sequence_offsets``) and each shot jitters by
+        shot_jitter_steps."""
         ramp = np.linspace(-1.0, 1.0, height) if height > 1 else np.zeros(1)
         block = np.zeros(height)
         lo = height // 2
         block[lo: lo + max(1, round(5 * height / 32))] = block_error_deg
         return LaserOptics(offset_m * ramp, np.deg2rad(elevation_error_deg * ramp + block),
-                           firing_spread, azimuth_jitter_steps)
+                           firing_spread, azimuth_jitter_steps,
+                           firing_offset_steps=firing_sequence_offsets(height), shot_jitter_steps=shot_jitter_steps)
+
+
+def firing_sequence_offsets(height: int) -> NDArray[np.float64]:
+    """(H,) per row (row 0 = highest), each laser's shot time within its firing, in firing
+    steps (so its azimuth offset is this times the step 2 pi / F): the lasers
+    fire one after another, laser id i at i / 40 of the cycle (the HDL-32E: 1.152 us of a
+    46.08 us cycle), and laser ids interleave the halves of the beams: id 2k is the k-th beam
+    from the bottom, id 2k+1 the k-th of the upper half (as the HDL-32E's calibration lists
+    them)."""
+    rows_from_bottom = np.arange(height)
+    half = (height + 1) // 2
+    laser_id = np.where(rows_from_bottom < half, 2 * rows_from_bottom, 2 * (rows_from_bottom - half) + 1)
+    fraction = laser_id / (1.25 * height)  # 32 lasers in 32 / 40 of the cycle
+    return fraction[::-1].astype(np.float64)  # row order: row 0 = the highest beam
 
 
 @dataclass(frozen=True)
@@ -134,10 +168,12 @@ class SelfOcclusion:
         return SelfOcclusion(blocked)
 
     def mask(self, az_rad: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """(F,) firing azimuths in the sensor frame -> (H, F) blocked rays."""
+        """(F,) firing azimuths or (H, F) shot azimuths in the sensor frame -> (H, F) blocked rays."""
         bins = self.blocked.shape[1]
         idx = np.floor((az_rad % (2.0 * np.pi)) / (2.0 * np.pi) * bins).astype(np.int64) % bins
-        return self.blocked[:, idx]
+        if idx.ndim == 1:
+            return self.blocked[:, idx]
+        return np.take_along_axis(self.blocked, idx, axis=1)
 
 
 def _ground_reflectivity(xy: NDArray[np.float64], block_m: float) -> NDArray[np.float64]:
@@ -178,10 +214,20 @@ def cast(
     az = az0 + step * np.arange(n_fire)  # (F,)
     if optics.azimuth_jitter_steps > 0:
         az = az + rng.normal(0.0, optics.azimuth_jitter_steps * step, size=n_fire)
+    shot_az = np.broadcast_to(az[None, :], (n_beams, n_fire))  # (H, F) each shot's azimuth
+    beam_offset = np.zeros(n_beams)
+    if optics.azimuth_offset_rad is not None:
+        beam_offset = beam_offset + np.asarray(optics.azimuth_offset_rad, np.float64)
+    if optics.firing_offset_steps is not None:
+        beam_offset = beam_offset + step * np.asarray(optics.firing_offset_steps, np.float64)
+    if np.any(beam_offset):
+        shot_az = shot_az + beam_offset[:, None]
+    if optics.shot_jitter_steps > 0:
+        shot_az = shot_az + rng.normal(0.0, optics.shot_jitter_steps * step, size=(n_beams, n_fire))
     el = spec.elevations_rad + optics.elevation_offset_rad  # (H,) true elevations, descending
     dirs_s = np.empty((n_beams, n_fire, 3))
-    dirs_s[..., 0] = np.cos(el)[:, None] * np.cos(az)[None, :]
-    dirs_s[..., 1] = np.cos(el)[:, None] * np.sin(az)[None, :]
+    dirs_s[..., 0] = np.cos(el)[:, None] * np.cos(shot_az)
+    dirs_s[..., 1] = np.cos(el)[:, None] * np.sin(shot_az)
     dirs_s[..., 2] = np.sin(el)[:, None]
     rot = global_SE3_sensor.rotation
     origin = global_SE3_sensor.translation
@@ -197,11 +243,13 @@ def cast(
     refl = _ground_reflectivity(gxy, block_m)
     cos_inc = np.abs(dirs_g[..., 2])
     if self_occlusion is not None:
-        owner[self_occlusion.mask(az)] = EGO
+        owner[self_occlusion.mask(shot_az)] = EGO
 
     n_rays = n_beams * n_fire
+    spread_steps = (optics.azimuth_jitter_steps + optics.shot_jitter_steps
+                    + float(np.max(np.abs(beam_offset), initial=0.0)) / step / 6.0)
     pairs = _ray_box_pairs(boxes, origin, rot, el, az0, step, n_fire, max_range_m,
-                           float(np.max(np.abs(z_off), initial=0.0)), optics.azimuth_jitter_steps)
+                           float(np.max(np.abs(z_off), initial=0.0)), spread_steps)
     box_of, row, col = pairs
     ray = row * n_fire + col
     open_ray = owner.ravel()[ray] != EGO  # rays the ego body blocks need no box test

@@ -34,20 +34,26 @@ def test_build_report_counts_every_point_of_the_native_images(one_scene_build: s
     # every firing written: the no-returns (about a quarter of the points) are "too close"
     assert 0.2 < per_scene["dropped_too_close"] / per_scene["points"] < 0.45
     assert per_scene["sweeps"] > 20
-    # issue 15's targets on sweeps that carry rings
+    # issue 29's targets on jittered sweeps that carry rings: >= 99 % kept, >= 99.9 % in their
+    # laser's row, the rows checked against the points' own elevations
     assert total["laser_row_fraction"] >= 0.999
-    assert total["kept_fraction"] >= 0.98
-    assert total["worst_kept_fraction"] >= 0.98
+    assert total["kept_fraction"] >= 0.99
+    assert total["worst_kept_fraction"] >= 0.99
+    assert total["rings_measured"] >= 30 * total["sweeps"]  # nearly every ring of every sweep
+    assert total["rings_agree"] == total["rings_measured"]
+    assert 0 < total["ring_worst_error_deg"] < 1.33  # within a beam gap of the profile's row
+    assert total["verified_row_fraction"] >= 0.999
 
 
 def test_inspect_shows_the_native_rules_and_loss(one_scene_build: str) -> None:
     summary = inspect_cache(one_scene_build)
     text = summary.to_text()
-    assert "native images: rows laser, collisions neighbour" in text
+    assert "native images: rows laser, collisions ordered" in text
+    assert "rings checked on the points" in text
     assert f"kept {summary.native_loss['kept_fraction']:.2%} of the points >= min range" in text
     assert summary.to_dict()["native_loss"]["points"] == read_report(one_scene_build)["summary"]["native_loss"]["points"]
     Path(one_scene_build, "build_report.json").unlink()  # a cache copied without its report
     bare = inspect_cache(one_scene_build)
     assert bare.native_loss == {}
-    assert "native images: rows laser, collisions neighbour" in bare.to_text()
+    assert "native images: rows laser, collisions ordered" in bare.to_text()
     assert "(build_report.json)" not in bare.to_text()

@@ -60,7 +60,7 @@ def test_roundtrip_every_key_every_backend(backend):
     cache = open_cache(url, **(so or {}))
     pairs = [p for items in parts.values() for p in items]
     assert len(cache) == len(pairs) == sum(i.num_samples for i in infos)
-    assert cache.spec["format_version"] == "3.0.0"
+    assert cache.spec["format_version"] == "3.1.0"
     assert cache.spec["shape"] == {"K": 3, "H": 4, "W": 16, "T": 6}
     assert cache.manifest.column_names == list(COLUMN_NAMES)
     for i, (sample, row) in enumerate(pairs):

@@ -21,9 +21,9 @@ from rvdata.cache import validate_cache
 from rvdata.contract import FORMAT_VERSION
 from rvdata.errors import SchemaError
 from rvdata.sensors import SensorSpec
-from tests.rvdata.cache_factories import assert_same_sample, make_sample
+from tests.rvdata.cache_factories import TINY_SENSOR, assert_same_sample, make_sample
 from tests.rvdata.test_cache import _parts, _write
-from tests.rvdata.test_content_hash import VECTOR_2
+from tests.rvdata.test_content_hash import VECTOR, VECTOR_2
 
 VECTOR_2_SAMPLES = [make_sample(i, num_objects=i % 3) for i in range(3)] + [make_sample(7, num_objects=1)]
 
@@ -44,14 +44,27 @@ def _as_version_1(url: Path) -> None:
         path.write_text(text.replace("2.0.0", "1.0.0"))
 
 
-def test_this_writer_writes_3_0_with_its_native_rules(tmp_path: Path) -> None:
+def test_this_writer_writes_3_1_with_its_native_rules(tmp_path: Path) -> None:
     url = tmp_path / "c"
     _write(str(url), _parts(1, 1))
     cache = open_cache(str(url))
-    assert FORMAT_VERSION == "3.0.0"
-    assert cache.spec["format_version"] == "3.0.0"
+    assert FORMAT_VERSION == "3.1.0"
+    assert cache.spec["format_version"] == "3.1.0"
     sensor = SensorSpec.from_dict(cache.spec["sensor"])
     assert (sensor.native_rows, sensor.native_collisions) == ("laser", "drop")  # TINY_SENSOR's defaults
+    assert sensor == TINY_SENSOR  # the profile is stored whole: ring order, offsets, beam origin
+    assert cache.spec["sensor"]["ring_order"] == "lowest_first"
+
+
+def test_a_3_0_cache_reads_with_the_old_sensor_defaults() -> None:
+    """rvcache.json of a 3.0 cache has no ring order, azimuth offsets or beam origin: they
+    are what a 3.0 cache meant (ring 0 = lowest laser, none, none)."""
+    cache = open_cache(str(VECTOR))
+    assert cache.spec["format_version"] == "3.0.0"
+    assert "ring_order" not in json.loads((VECTOR / "rvcache.json").read_text())["sensor"]
+    sensor = SensorSpec.from_dict(cache.spec["sensor"])
+    assert (sensor.ring_order, sensor.azimuth_offsets_deg, sensor.beam_origin_m) == ("lowest_first", (), 0.0)
+    assert sensor.ring_to_row([0, sensor.height - 1]).tolist() == [sensor.height - 1, 0]
 
 
 @pytest.mark.parametrize("version", ["2.0.0", "1.0.0"])
@@ -84,10 +97,10 @@ def test_a_group_of_another_major_version_than_rvcache_json_is_refused(tmp_path:
     _write(str(url), _parts(1, 1))
     meta = url / "rvcache.json"
     doc = json.loads(meta.read_text())
-    doc["format_version"] = "2.0.0"  # parts still say 3.0.0: a mixed cache is not read silently
+    doc["format_version"] = "2.0.0"  # parts still say 3.1.0: a mixed cache is not read silently
     meta.write_text(json.dumps(doc))
     cache = open_cache(str(url))
-    with pytest.raises(SchemaError, match=r"3\.0\.0.*2\.0\.0|2\.0\.0.*3\.0\.0"):
+    with pytest.raises(SchemaError, match=r"3\.1\.0.*2\.0\.0|2\.0\.0.*3\.1\.0"):
         cache[0]
 
 

@@ -311,3 +311,51 @@ def test_neighbour_rule_agrees_with_a_loop_reference(seed):
     pts = np.stack([_at(int(rows[i]), float(col_coord[i]), float(r[i])) for i in range(n)])
     wins = project_winners(pts, HDL32E, rows=rows, neighbour=True)
     assert dict(zip(wins.cells.tolist(), wins.winners.tolist(), strict=True)) == _reference_neighbour(pts, HDL32E, rows)
+
+
+def test_ordered_rule_spreads_a_cluster_over_the_free_columns_in_azimuth_order():
+    """Row 3 holds points at exact columns 1.5, 2.2, 2.6 (a loser: farther than 2.2), 3.5,
+    4.5; columns 0 and 5.. are free. Both neighbours of column 2 are taken, so the neighbour
+    rule drops the loser; the nearest rule shifts toward column 0 (2 away, against 3 to the
+    right): 1.5 moves to 0, of 2.2 and 2.6 the one nearer column 0 (2.2) moves to 1, and the
+    row keeps its points in azimuth order."""
+    pts = np.stack([_at(3, c, r) for c, r in ((1.5, 9.0), (2.2, 5.0), (2.6, 6.0), (3.5, 9.0), (4.5, 9.0))])
+    dropped = project_winners(pts, HDL32E, neighbour=True)
+    assert dropped.num_kept - len(dropped.cells) == 1
+    wins = project_winners(pts, HDL32E, ordered=True, with_point_cell=True)
+    got = dict(zip((wins.cells % W).tolist(), wins.winners.tolist(), strict=True))
+    assert got == {0: 0, 1: 1, 2: 2, 3: 3, 4: 4}
+    assert wins.num_moved == 2  # points 0 and 1 left their azimuth's column
+    assert wins.point_cell.tolist() == [3 * W + c for c in range(5)]
+    np.testing.assert_array_equal(wins.r, np.linalg.norm(pts[wins.winners], axis=1))  # their own r, theta
+    # across the seam: the free column nearest to column 0 is W-1 (left), so 0's points shift into it
+    pts = np.stack([_at(4, c, r) for c, r in ((0.4, 5.0), (0.6, 6.0), (1.5, 9.0), (2.5, 9.0))])
+    wins = project_winners(pts, HDL32E, ordered=True)
+    got = dict(zip((wins.cells % W).tolist(), wins.winners.tolist(), strict=True))
+    assert got == {W - 1: 0, 0: 1, 1: 2, 2: 3}
+    with pytest.raises(ValueError, match="exclude"):
+        project_winners(pts, HDL32E, ordered=True, neighbour=True)
+
+
+def test_ordered_rule_keeps_every_point_of_overfull_stretches():
+    """A turn of 1,063 firings in 1,088 columns whose sweep runs 24 firings past the seam and
+    jitters (what real sweeps show: losers whose neighbours are taken): the neighbour rule
+    drops some 2 % of the points, the nearest rule none, and no point leaves its azimuth's
+    column by more than a few columns."""
+    rng = np.random.default_rng(5)
+    spec = dataclasses.replace(HDL32E_PROFILE, width=1088)
+    firings, turn = 1087, 1063
+    step = 2 * np.pi / turn
+    az = rng.uniform(-np.pi, np.pi) + step * np.arange(firings)
+    shot = az[None, :] + rng.normal(0.0, 0.1 * step, size=(32, firings))  # (H, F)
+    el = spec.elevations_rad[:, None]
+    d = np.stack([np.cos(el) * np.cos(shot), np.cos(el) * np.sin(shot), np.sin(el) * np.ones_like(shot)], -1)
+    pts = (12.0 * d).reshape(-1, 3)
+    rows = np.repeat(np.arange(32), firings)
+    neighbour = project_winners(pts, spec, rows=rows, neighbour=True)
+    ordered = project_winners(pts, spec, rows=rows, ordered=True, with_point_cell=True)
+    assert len(neighbour.cells) / neighbour.num_kept < 0.985
+    assert len(ordered.cells) == ordered.num_kept == len(pts)
+    col = np.floor((np.arctan2(pts[:, 1], pts[:, 0]) + np.pi) / (2 * np.pi) * spec.width).astype(int) % spec.width
+    off = (ordered.point_cell % spec.width - col + spec.width // 2) % spec.width - spec.width // 2
+    assert np.abs(off).max() <= 16

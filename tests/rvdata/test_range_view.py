@@ -193,9 +193,9 @@ def test_cell_points_are_raw_points(source, synthetic_frames, synthetic_samples,
         )
         np.testing.assert_array_equal(s["features"][k, 2].ravel()[v], raw[:, 3].astype(np.float32))
         # every cell holds the nearest of the raw points that project there (laser rows,
-        # losers in a free neighbour column)
+        # losers in the nearest free column of their row)
         wins = project_winners(frame.points_sensor[k], HDL32E, rows=laser_rows(frame.points_sensor[k], HDL32E),
-                               neighbour=True)
+                               ordered=True)
         np.testing.assert_array_equal(wins.paint(wins.winners, np.int32, -1), pi)
 
 
@@ -476,14 +476,15 @@ def test_a_bad_ring_is_an_input_error_naming_the_scene(ring):
     sweep = _ringed(np.stack([_toward(0.0, 10, 10.0), _toward(0.0, 20, 10.0)]), [23, 23])
     sweep[1, 4] = ring
     frame = frame_from_points([sweep, sweep], np.stack([np.eye(4), np.eye(4)]), scene="scene-ring")
-    with pytest.raises(InputError, match=r"scene scene-ring: .*point 1 has ring .*0\.\.31"):
+    with pytest.raises(InputError, match=r"scene scene-ring: .*ring .* is not a laser of sensor 'hdl32' \(rings 0\.\.31"):
         _two_sweep_builder().build(frame)
 
 
 def test_native_loss_accounts_for_every_point(synthetic_frames):
     """Every point of every distinct sweep is kept or dropped for one named reason; the synthetic
-    sweeps (every firing written, laser rows, 1088 neighbour columns) keep >= 98 % of their
-    returns, all in their laser's row."""
+    sweeps (every firing written, each shot's timing jittered, laser rows, 1088 ordered
+    columns) keep >= 99 % of their returns, >= 99.9 % in their laser's row as the points'
+    own elevations confirm (each ring measured at its row's elevation)."""
     builder = SampleBuilder(BuildConfig())
     samples = [builder.build(f) for f in synthetic_frames]
     st = builder.stats
@@ -494,12 +495,30 @@ def test_native_loss_accounts_for_every_point(synthetic_frames):
     assert st.native_dropped_out_of_fov == 0  # every point has its laser
     assert st.native_laser_rows == st.native_kept
     assert st.native_moved_to_neighbour > 0
-    assert st.native_worst_kept_fraction >= 0.98
+    assert st.native_worst_kept_fraction >= 0.99
     returns = st.native_points - st.native_dropped_nonfinite - st.native_dropped_too_close
-    assert st.native_kept / returns >= 0.98
+    assert st.native_kept / returns >= 0.99
+    assert st.native_laser_rows_verified >= 0.999 * st.native_kept
+    assert st.native_rings_agree == st.native_rings_measured >= 30 * st.native_sweeps
+    # the same sweeps with the ring order flipped fail, naming the ring and both elevations
+    flipped = dataclasses.replace(HDL32E, ring_order="highest_first")
+    with pytest.raises(InputError, match=r"ring \d+ does not fit sensor 'hdl32': its points' median elevation "
+                                         r"is [-+]\d+\.\d\d deg, the profile's row for it [-+]\d+\.\d\d deg"):
+        SampleBuilder(BuildConfig(), spec=flipped).build(synthetic_frames[0])
     s = samples[-1]
     for k in range(s["valid"].shape[0]):  # kept points sit in their laser's row
         pi = s["point_index"][k]
         rows = np.nonzero(pi >= 0)[0]
         ring = synthetic_frames[-1].points_sensor[k][pi[pi >= 0], 4]
         np.testing.assert_array_equal(rows, 31 - ring.astype(int))
+
+
+def test_a_sweep_below_the_native_floor_fails_naming_the_figure_and_the_profile(synthetic_frames):
+    """256 columns for a 1,085-firing sensor: the native image keeps about a quarter of each
+    sweep, below the 95 % floor; a lower floor lets it through."""
+    narrow = dataclasses.replace(HDL32E, width=256, native_collisions="drop")
+    with pytest.raises(InputError, match=r"native image keeps \d+\.\d\d% of the points >= 1 m, below the floor "
+                                         r"95% \(sensor 'hdl32', 32 x 256, native_collisions 'drop'\)"):
+        SampleBuilder(BuildConfig(), spec=narrow).build(synthetic_frames[0])
+    lenient = BuildConfig(native_min_kept_fraction=0.1)
+    assert SampleBuilder(lenient, spec=narrow).build(synthetic_frames[0])["valid"].any()

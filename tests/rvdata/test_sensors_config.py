@@ -12,7 +12,7 @@ from rvdata.sensors import HDL32E, LIDAR64, SensorSpec, sensor_profile
 
 def test_hdl32e_profile_matches_nuscenes() -> None:
     assert HDL32E.shape == (32, 1088)  # >= the ~1,085 firings per turn, divisible by 4
-    assert (HDL32E.native_rows, HDL32E.native_collisions) == ("laser", "neighbour")
+    assert (HDL32E.native_rows, HDL32E.native_collisions) == ("laser", "ordered")
     assert HDL32E.elevations_deg[0] == pytest.approx(10.67)
     assert HDL32E.elevations_deg[-1] == pytest.approx(-30.67, abs=0.01)
     np.testing.assert_allclose(np.diff(HDL32E.elevations_deg), -4.0 / 3.0)
