@@ -354,10 +354,12 @@ def _command(path: str, cloud: CloudTopic, chain: tuple[str, ...], via: dict[str
             parts.append(f"--map-frame {root}")
     else:
         parts.append("--static-pose")
-    k = 5
+    k = 5  # the model's K, or what the log's span at the 10 Hz frame rate allows
     if cloud.sweep_hz > 0 and cloud.messages:
         span_s = (cloud.messages - 1) / cloud.sweep_hz
         k = int(max(2, min(5, np.floor(span_s * 10 + 0.25) + 1)))
+    elif cloud.messages < 5:
+        k = 2
     parts.append(f"--num-sweeps {k}")
     parts.append("--out CACHE")
     return " ".join(parts)

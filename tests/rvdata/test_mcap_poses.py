@@ -27,7 +27,7 @@ from rvdata.synth.mcap_writer import write_mcap_scene
 
 ROS2 = McapSourceConfig.defaults("ros2")
 VLP = {"lidar_topic": "/velodyne_points", "lidar_frame": "velodyne"}
-FLAGS = ["--lidar-topic", "/velodyne_points", "--lidar-frame", "velodyne"]
+FLAGS = ["--lidar-topic", "/velodyne_points", "--lidar-frame", "velodyne", "--sensor", "vlp16"]
 
 
 @pytest.fixture(scope="module")
