@@ -73,7 +73,7 @@ def test_training_config_serves_online_variants(tiny_cache: Any, tmp_path: Any) 
     last_epoch = {}
     for online in (0, 1):
         cfg = replace(base, data=replace(base.data, split=(), variants=(0,), augment_online=online,
-                                         crop_width=0, shuffle=False),
+                                         shuffle=False),
                       train=replace(base.train, steps=n + 1, log_every=1, checkpoint_every=n + 1))
         train(tiny_cache.url, tmp_path / f"run{online}", cfg)
         rows = list(csv.DictReader((tmp_path / f"run{online}" / "metrics.csv").open()))
