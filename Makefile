@@ -4,6 +4,9 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
+# The suite runs on every core (pytest-xdist, a test file per worker at a time); `make test
+# JOBS=0` runs it in one process.
+JOBS ?= auto
 STAMP := $(VENV)/.installed-stamp
 
 .PHONY: demo test test-all lint bench clean venv
@@ -21,10 +24,12 @@ demo: $(STAMP)
 	$(PY) -m pipelines.demo
 
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(JOBS) --dist loadfile
 
+# The default suite and the slow one (marked slow: whole experiments, external clusters, long
+# fuzz and exit loops), in one run, so neither rots.
 test-all: $(STAMP)
-	$(PY) -m pytest -m 'not gpu'
+	$(PY) -m pytest -n $(JOBS) --dist loadfile -m 'not gpu'
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check rvdata rvmodel pipelines tests bench
