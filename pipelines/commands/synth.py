@@ -29,8 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="sweeps per second (default 20, as nuScenes; vendor drivers: 10)")
     p.add_argument("--columns", type=positive_int, default=None,
                    help="firings per turn (default: 1085 for hdl32, else the profile's width)")
-    p.add_argument("--poses", choices=("tf", "odometry", "none"), default=None,
-                   help="a vendor driver's log: poses on /tf, as nav_msgs/Odometry on /odom, or "
+    p.add_argument("--poses", choices=("tf", "odometry", "pose", "none"), default=None,
+                   help="a vendor driver's log: poses on /tf, as nav_msgs/Odometry on /odom, as "
+                        "the sensor's geometry_msgs/PoseStamped on /pose, or "
                         "none (default: tf; none for velodyne, whose driver records none)")
     p.add_argument("--version", choices=("v1.0-mini", "v1.0-trainval"), default="v1.0-mini")
     p.add_argument("--format", choices=("nuscenes", "mcap-foxglove", "mcap-ros2"), default="nuscenes",

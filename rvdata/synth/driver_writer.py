@@ -21,7 +21,8 @@ An Ouster sensor given by its metadata JSON also gets that JSON once on ``/ouste
 
 Poses (``poses``): "tf" (map -> base_link on /tf, base_link -> sensor on /tf_static),
 "odometry" (nav_msgs/msg/Odometry map -> base_link on /odom, the static edge on
-/tf_static) or "none" (the velodyne driver alone records no poses; annotations are then
+/tf_static), "pose" (geometry_msgs/msg/PoseStamped: the sensor's own pose in map on /pose,
+no /tf at all, as a SLAM or GNSS/INS node may publish it) or "none" (the velodyne driver alone records no poses; annotations are then
 not written, they would have no frame to live in). Header stamp = sweep time; log time =
 stamp + RECEIVE_LATENCY_US (rosbag2 records the receive time). ``flip_rings`` writes ring
 H-1-ring: a log whose ring order is the other driver's (what a wrong profile sees).
@@ -40,7 +41,7 @@ from numpy.typing import NDArray
 from rvdata.geometry import SE3
 from rvdata.sensors import SensorSpec
 
-PoseSource = Literal["tf", "odometry", "none"]
+PoseSource = Literal["tf", "odometry", "pose", "none"]
 METADATA_TOPIC = "/ouster/metadata"  # std_msgs/msg/String: the unit's metadata JSON (ouster-ros)
 RECEIVE_LATENCY_US = 4_000
 
@@ -78,6 +79,16 @@ VELODYNE = DriverStyle(
     {"x": _F32, "y": _F32, "z": _F32, "intensity": _F32, "ring": _U16, "time": _F32})
 STYLES = {"ouster": OUSTER, "velodyne": VELODYNE}
 
+_POSE_MSGDEFS = """================================================================================
+MSG: geometry_msgs/Pose
+Point position
+Quaternion orientation
+================================================================================
+MSG: geometry_msgs/Point
+float64 x
+float64 y
+float64 z
+"""
 ODOMETRY_MSGDEF_HEAD = """std_msgs/Header header
 string child_frame_id
 geometry_msgs/PoseWithCovariance pose
@@ -94,15 +105,9 @@ float64[36] covariance
 MSG: geometry_msgs/Twist
 Vector3 linear
 Vector3 angular
-================================================================================
-MSG: geometry_msgs/Pose
-Point position
-Quaternion orientation
-================================================================================
-MSG: geometry_msgs/Point
-float64 x
-float64 y
-float64 z
+""" + _POSE_MSGDEFS
+POSESTAMPED_MSGDEF_HEAD = """std_msgs/Header header
+geometry_msgs/Pose pose
 """
 
 
@@ -199,6 +204,9 @@ class DriverLog:
         self.odom_schema = self.writer.register_msgdef(
             "nav_msgs/msg/Odometry", ODOMETRY_MSGDEF_HEAD + mw._GEOMETRY + mw._HEADER) \
             if poses == "odometry" else None
+        self.pose_schema = self.writer.register_msgdef(
+            "geometry_msgs/msg/PoseStamped", POSESTAMPED_MSGDEF_HEAD + _POSE_MSGDEFS
+            + mw._GEOMETRY + mw._HEADER) if poses == "pose" else None
         self.box_schema = self.writer.register_msgdef("visualization_msgs/msg/MarkerArray",
                                                       mw.MARKERARRAY_MSGDEF)
         self.static_written = False
@@ -214,6 +222,13 @@ class DriverLog:
             return
         mw = self.mw
         t_ns = mw._ns(t_us)[0]
+        if self.pose_schema is not None:  # the sensor's pose itself, no transforms
+            pose = mw._ros_pose(global_SE3_ego.compose(ego_SE3_sensor))
+            self.writer.write_message("/pose", self.pose_schema, {
+                "header": mw._header(t_us, "map"),
+                "pose": {"position": pose["translation"], "orientation": pose["rotation"]}},
+                log_time=t_ns)
+            return
         if not self.static_written:
             self.writer.write_message("/tf_static", self.tf_schema, {"transforms": [
                 {"header": mw._header(t_us, "base_link"), "child_frame_id": self.style.frame,

@@ -40,7 +40,7 @@ from rvdata.synth.scene import SimulatedScene, simulate_scene
 log = logging.getLogger(__name__)
 
 McapFlavour = Literal["foxglove", "ros2"]
-PoseSource = Literal["tf", "odometry", "none"]
+PoseSource = Literal["tf", "odometry", "pose", "none"]
 FIELDS = ("x", "y", "z", "intensity", "ring")
 # float32 x, y, z, intensity at 0, 4, 8, 12 and the laser as uint16 ring at 16, as the
 # Velodyne ROS 2 driver writes it (ring 0 = the lowest laser)
@@ -365,7 +365,7 @@ def write_mcap_scene(
 
     A scene of a vendor driver (``sim.config.driver_name`` "ouster" / "velodyne") is written
     as that ROS 2 driver publishes it (rvdata.synth.driver_writer: ``poses`` "tf" /
-    "odometry" / "none", default "tf", "none" for velodyne; ``flip_rings``)."""
+    "odometry" / "pose" / "none", default "tf", "none" for velodyne; ``flip_rings``)."""
     if flavour not in ("foxglove", "ros2"):
         raise ConfigError(f"mcap flavour: expected 'foxglove' or 'ros2', got {flavour!r}")
     driver = sim.config.driver_name
@@ -379,8 +379,8 @@ def write_mcap_scene(
         from rvdata.synth.driver_writer import STYLES, DriverLog
 
         source = poses if poses is not None else ("none" if driver == "velodyne" else "tf")
-        if source not in ("tf", "odometry", "none"):
-            raise ConfigError(f"synth poses: expected tf, odometry or none, got {source!r}")
+        if source not in ("tf", "odometry", "pose", "none"):
+            raise ConfigError(f"synth poses: expected tf, odometry, pose or none, got {source!r}")
         annotations = annotations and source != "none"  # boxes need a map frame
         sensor_file = Path(sim.config.sensor)
         meta = (sensor_file.read_text() if driver == "ouster" and sensor_file.suffix.lower() == ".json"

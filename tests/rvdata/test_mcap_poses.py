@@ -1,8 +1,9 @@
 """Where an MCAP log's poses come from, and the `rvdata build mcap` flags that say it.
 
 Small VLP-16 logs as the velodyne ROS 2 driver writes them (rvdata.synth.driver_writer):
-with /tf, with nav_msgs/msg/Odometry on /odom, or with no poses at all (the driver alone).
-Poses from /odom equal those from /tf; a log without poses needs --static-pose or
+with /tf, with nav_msgs/msg/Odometry on /odom, with the sensor's geometry_msgs/msg/
+PoseStamped on /pose, or with no poses at all (the driver alone). Poses from /odom and
+/pose equal those from /tf; a log without poses needs --static-pose or
 --pose-topic and says so in one line; a build whose every scene failed blocks no rebuild
 with another config; a log too short for K says "needs K sweeps, has N".
 """
@@ -32,26 +33,28 @@ FLAGS = ["--lidar-topic", "/velodyne_points", "--lidar-frame", "velodyne", "--se
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """One simulated VLP-16 scene (3 sweeps at 10 Hz, 360 firings) written three ways."""
+    """One simulated VLP-16 scene (3 sweeps at 10 Hz, 360 firings) written four ways."""
     cfg = SynthConfig(seconds=0.4, seed=0, sensor="vlp16", sweep_hz=10.0, keyframe_every=2,
                       firings_per_sweep=360)
     sim = simulate_scene(0, config=cfg)
     root = tmp_path_factory.mktemp("mcap_poses")
     out = {}
-    for poses in ("tf", "odometry", "none"):
+    for poses in ("tf", "odometry", "pose", "none"):
         out[poses] = root / poses / "drive.mcap"
         out[poses].parent.mkdir()
         write_mcap_scene(sim, out[poses], "ros2", scene="drive", poses=poses)  # type: ignore[arg-type]
     return out
 
 
-def test_odometry_poses_equal_tf_poses(logs: dict[str, Path]) -> None:
+def test_odometry_and_pose_stamped_poses_equal_tf_poses(logs: dict[str, Path]) -> None:
     by_tf = plan_mcap_file(str(logs["tf"]), replace(ROS2, **VLP))
     odom = McapSourceConfig.from_dict({**ROS2.to_dict(), **VLP, "pose_topic": "/odom"})  # as TOML
     by_odom = plan_mcap_file(str(logs["odometry"]), odom)
     assert by_tf.num_sweeps == by_odom.num_sweeps == 3
     assert np.isfinite(by_tf.global_SE3_sensor).all()
     np.testing.assert_allclose(by_odom.global_SE3_sensor, by_tf.global_SE3_sensor, atol=1e-9)
+    stamped = plan_mcap_file(str(logs["pose"]), replace(ROS2, **VLP, pose_topic="/pose"))
+    np.testing.assert_allclose(stamped.global_SE3_sensor, by_tf.global_SE3_sensor, atol=1e-9)
     moved = by_tf.global_SE3_sensor[-1, :3, 3] - by_tf.global_SE3_sensor[0, :3, 3]
     assert np.linalg.norm(moved) > 1e-3  # the poses change over the log
 

@@ -1,6 +1,6 @@
 """`rvdata probe LOG`: what a log holds and the build command for it, on small logs as the
 ouster-ros and velodyne ROS 2 drivers write them (an OS1-32 with poses on /tf, a VLP-16
-with no poses, the VLP-16 with nav_msgs/Odometry on /odom). The printed command builds the
+with no poses, the VLP-16 with nav_msgs/Odometry on /odom or its own PoseStamped on /pose). The printed command builds the
 log as it stands.
 """
 
@@ -25,7 +25,7 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("probe")
     out = {}
     for name, sensor, poses in (("ouster", "os1_32", "tf"), ("velodyne", "vlp16", "none"),
-                                ("odometry", "vlp16", "odometry")):
+                                ("odometry", "vlp16", "odometry"), ("pose", "vlp16", "pose")):
         cfg = SynthConfig(seconds=0.4, seed=3, sensor=sensor, sweep_hz=10.0, keyframe_every=2,
                           firings_per_sweep=256)
         out[name] = root / f"{name}.mcap"
@@ -76,6 +76,9 @@ def test_probe_says_which_pose_option_a_log_needs(logs: dict[str, Path]) -> None
     assert odom.chains["velodyne"] == ("velodyne", "base_link", "map")
     assert "--pose-topic /odom" in odom.command
     assert "--static-pose" not in odom.command
+    stamped = probe_mcap(str(logs["pose"]))  # PoseStamped: the pose of the lidar frame itself
+    assert stamped.chains["velodyne"] == ("velodyne", "map")
+    assert "--pose-topic /pose" in stamped.command
 
 
 def test_a_flipped_ring_order_is_named_and_no_built_in_is_proposed(tmp_path: Path) -> None:
