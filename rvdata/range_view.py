@@ -90,7 +90,8 @@ def laser_rows(points_sensor: NDArray[np.float32], spec: SensorSpec) -> NDArray[
 def native_image(points_sensor: NDArray[np.float32], spec: SensorSpec, *, moved: bool = False) -> SweepImage:
     """(N, 5) raw rows of a sweep in its own frame -> its native range image (rows by the
     spec's native_rows rule; ``moved`` points, as an augmented sweep's, by nearest elevation;
-    cell losers by the spec's native_collisions rule, augmented sweeps included). A sweep
+    cell losers by the spec's native_collisions rule, augmented sweeps included, except that
+    moved points take "neighbour" for "ordered"). A sweep
     whose laser rows are used has its rings checked against its points first
     (rvdata.rings): ValueError naming the ring and both elevations when one disagrees."""
     use_laser = spec.native_rows == "laser" and not moved
@@ -100,8 +101,11 @@ def native_image(points_sensor: NDArray[np.float32], spec: SensorSpec, *, moved:
         if not agreement.ok:
             raise ValueError(agreement.describe())
     rows = laser_rows(points_sensor, spec) if use_laser else None
-    wins = project_winners(points_sensor, spec, rows=rows, neighbour=spec.native_collisions == "neighbour",
-                           ordered=spec.native_collisions == "ordered")
+    # "ordered" lays a sweep's own rows out again; moved points (no laser, rows by elevation)
+    # take the neighbour rule, whose moves stay local, so an online augmentation of the
+    # stored points reproduces the built variant's cells (rvdata.augment_online)
+    rule = "neighbour" if moved and spec.native_collisions == "ordered" else spec.native_collisions
+    wins = project_winners(points_sensor, spec, rows=rows, neighbour=rule == "neighbour", ordered=rule == "ordered")
     r32 = wins.r.astype(np.float32)
     th32 = wins.theta.astype(np.float32)
     ph32 = wins.phi.astype(np.float32)
