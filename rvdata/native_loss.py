@@ -61,7 +61,8 @@ def summarize(per_scene: Iterable[Mapping[str, float]]) -> dict[str, float]:
         totals["kept_fraction"] = totals.get("kept", 0) / returns if returns else 1.0
         kept = totals.get("kept", 0)
         totals["laser_row_fraction"] = totals.get("laser_rows", 0) / kept if kept else 0.0
-        totals["verified_row_fraction"] = totals.get("laser_rows_verified", 0) / kept if kept else 0.0
+        if "laser_rows_verified" in totals:  # reports before 3.1 did not check rows against the points
+            totals["verified_row_fraction"] = totals["laser_rows_verified"] / kept if kept else 0.0
     return totals
 
 
@@ -76,7 +77,8 @@ def describe(totals: Mapping[str, float]) -> str:
                  f"{n('rings_close')} within half a beam gap, worst {totals.get('ring_worst_error_deg', 0.0):.2f} deg)")
     return (f"native images: kept {totals['kept_fraction']:.2%} of the points >= min range "
             f"(worst sweep {totals.get('worst_kept_fraction', 1.0):.2%}), "
-            f"{totals.get('verified_row_fraction', 0.0):.2%} of them in their laser's row{rings}, "
+            f"{totals.get('verified_row_fraction', totals.get('laser_row_fraction', 0.0)):.2%} of them in their "
+            f"laser's row{rings}, "
             f"{n('moved_to_neighbour')} off their azimuth's column; dropped "
             f"{n('dropped_collision')} to collisions, {n('dropped_out_of_fov')} out of the vertical field, "
             f"{n('dropped_too_close')} too close, {n('dropped_nonfinite')} non-finite ({n('sweeps')} sweeps)")
