@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -57,3 +58,17 @@ def test_inspect_shows_the_native_rules_and_loss(one_scene_build: str) -> None:
     assert bare.native_loss == {}
     assert "native images: rows laser, collisions ordered" in bare.to_text()
     assert "(build_report.json)" not in bare.to_text()
+
+
+def test_a_build_with_another_sensors_profile_fails_its_scene_in_one_line(tiny_nuscenes: Any, tmp_path: Path) -> None:
+    """--sensor vlp32c on HDL-32E sweeps: the rings' measured elevations are not the
+    profile's, so the scene fails naming the sensor, a ring and both elevations."""
+    scene = tiny_nuscenes.scene_names[0]
+    report = build_nuscenes(tiny_nuscenes.dataroot, tiny_nuscenes.version, out=str(tmp_path / "c"), workers=1,
+                            quiet=True, scenes=[scene], sensor="vlp32c")
+    assert report.exit_code == 1
+    (failed,) = read_report(str(tmp_path / "c"))["scenes"]
+    assert failed["status"] == "failed"
+    assert re.search(rf"scene {scene}: .*ring \d+ does not fit sensor 'vlp32c': its points' median elevation "
+                     r"is [-+]\d+\.\d\d deg, the profile's row for it [-+]\d+\.\d\d deg", failed["reason"])
+    assert "\n" not in failed["reason"]
