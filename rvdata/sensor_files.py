@@ -67,10 +67,11 @@ def spec_from_lasers(
     rows = np.empty(len(el), np.int64)
     rows[order] = np.arange(len(el))  # ring -> row
     h = len(el)
+    table: tuple[int, ...] = ()
     if np.array_equal(rows, h - 1 - np.arange(h)):
-        ring_order, table = "lowest_first", ()
+        ring_order = "lowest_first"
     elif np.array_equal(rows, np.arange(h)):
-        ring_order, table = "highest_first", ()
+        ring_order = "highest_first"
     else:
         ring_order, table = "table", tuple(int(r) for r in rows)
 
