@@ -44,6 +44,7 @@ block_size = 2
 split = []
 scenes = ["scene-0061"]
 crop_width = 256
+crop_center_deg = 90.0  # ahead of the ego, where scene-0103 has 4-8 vehicles with cells
 [train]
 steps = 3
 checkpoint_every = 2

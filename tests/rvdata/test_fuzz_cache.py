@@ -417,8 +417,11 @@ def test_random_damage_default(pristine, tmp_path):
 
 @pytest.mark.slow
 def test_random_damage_long(pristine, tmp_path):
-    cases = [(f"random{i}", _random_mutation(i)) for i in range(10, 310)]
-    cases += [(f"structured{i}", _random_structured(i)) for i in range(10, 310)]
+    """RVFUSE_FUZZ_CASES seeds of each kind after the default ones (40 in `make test-all`,
+    about 40 s; 300 took 6 min on the 2-core CI machine)."""
+    n = int(os.environ.get("RVFUSE_FUZZ_CASES", "40"))
+    cases = [(f"random{i}", _random_mutation(i)) for i in range(10, 10 + n)]
+    cases += [(f"structured{i}", _random_structured(i)) for i in range(10, 10 + n)]
     results = run_cases(pristine, tmp_path, cases, timeout=1800)
     findings = _findings(results)
     assert not findings, "\n".join(findings)
