@@ -2,10 +2,11 @@
 
 A nuScenes ``.pcd.bin`` is a headerless little-endian float32 array of N rows of
 (x, y, z, intensity, ring) in the sensor frame: ring is the laser that fired the point
-(a whole number, 0 = the lowest laser; native images put it in row H-1-ring), and every
-firing is written, no-returns as points within 1 m of the origin. Rows are returned exactly
-as stored: ``point_index`` in the cache indexes them, so nothing is dropped here (the ring
-is checked where H is known, rvdata.range_view.laser_rows).
+(a whole number, 0 = the lowest laser: the hdl32 profile's ring order puts it in row
+H-1-ring), and every firing is written, no-returns as points within 1 m of the origin. Rows
+are returned exactly as stored: ``point_index`` in the cache indexes them, so nothing is
+dropped here (the rings are checked against the profile where it is known: rvdata.rings,
+rvdata.range_view.native_image).
 
 Notation: N: points of one sweep.
 """
