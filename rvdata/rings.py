@@ -8,13 +8,15 @@ beams' origin, where it is nearest to the beam's true elevation), seen from the 
 origin as the profile gives it (``beam_origin_m``, ``beam_origin_z_m``), against the
 elevation of the row the ring maps to. A ring with too few far points (the lowest lasers
 of a car-top sensor meet the ground within a few metres) is measured on its points beyond
-``NEAR_M`` instead, with ``NEAR_TOLERANCE`` times the tolerance (parallax grows near). A ring agrees when the two lie within
-``tolerance_deg(row)``: the gap to the nearer neighbouring beam (never less than
-``MIN_TOLERANCE_DEG``), so a ring is refused once it sits at or past another beam's
-elevation. A full gap, not half of one: real lasers sit a fraction of a degree off their
-nominal elevation and seen from the frame origin their near points shift further (nuScenes'
-HDL-32E: up to ~0.7 deg of a 1.33 deg gap on a block of lasers). ``rings_close`` counts the
-rings within half a gap, the stricter figure the reports give.
+``NEAR_M`` instead, with ``NEAR_TOLERANCE`` times the tolerance (parallax grows near).
+
+A ring agrees when the two lie within ``tolerance_deg(row)``: the gap to the nearer
+neighbouring beam, and never less than ``MIN_TOLERANCE_DEG`` (1 deg). A full gap, not half
+of one, and a floor in degrees: real lasers sit a fraction of a degree off their nominal
+elevation, and seen from the frame origin their points shift further (nuScenes' HDL-32E:
+up to ~0.7 deg on a block of lasers), whatever the beam gap; what the check is for (a
+flipped ring order, another sensor's profile, a ring beyond H) puts rings degrees off.
+``rings_close`` counts the rings within half a gap, the stricter figure the reports give.
 
 A ring beyond the profile's H, a flipped ring order (ouster-ros counts from the top, the
 velodyne driver from the bottom) or another sensor's profile fails that way: ``check_rings``
@@ -39,7 +41,7 @@ FAR_M = 5.0  # a ring is measured on its points at least this far from the beams
 NEAR_M = 2.5  # ... or, with too few of those, on its points at least this far
 MIN_FAR_POINTS = 20  # points a ring needs to be measured
 NEAR_TOLERANCE = 2.0  # a ring measured on near points may be this many gaps off
-MIN_TOLERANCE_DEG = 0.1
+MIN_TOLERANCE_DEG = 1.0  # real lasers and their parallax: a fraction of a degree whatever the beam gap
 SAMPLE_POINTS = 16384  # a sweep with more points is measured on every k-th of them
 
 
