@@ -522,3 +522,18 @@ def test_a_sweep_below_the_native_floor_fails_naming_the_figure_and_the_profile(
         SampleBuilder(BuildConfig(), spec=narrow).build(synthetic_frames[0])
     lenient = BuildConfig(native_min_kept_fraction=0.1)
     assert SampleBuilder(lenient, spec=narrow).build(synthetic_frames[0])["valid"].any()
+
+
+def test_synthetic_sweeps_collide_as_real_ones_do(synthetic_frames):
+    """Each shot's timing jitters (rvdata.synth.lidar): on these sweeps the neighbour rule
+    keeps about what it keeps on real nuScenes sweeps (97.8 %), the ordered rule every point."""
+    kept = {}
+    for rule in ("drop", "neighbour", "ordered"):
+        spec = dataclasses.replace(HDL32E, native_collisions=rule)
+        builder = SampleBuilder(BuildConfig(native_min_kept_fraction=0.0), spec=spec)
+        builder.build(synthetic_frames[0])
+        st = builder.stats
+        kept[rule] = st.native_kept / (st.native_points - st.native_dropped_nonfinite - st.native_dropped_too_close)
+    assert kept["drop"] < 0.95
+    assert 0.96 < kept["neighbour"] < 0.99
+    assert kept["ordered"] == 1.0
