@@ -42,7 +42,7 @@ NEAR_M = 2.5  # ... or, with too few of those, on its points at least this far
 MIN_FAR_POINTS = 20  # points a ring needs to be measured
 NEAR_TOLERANCE = 2.0  # a ring measured on near points may be this many gaps off
 MIN_TOLERANCE_DEG = 1.0  # real lasers and their parallax: a fraction of a degree whatever the beam gap
-SAMPLE_POINTS = 16384  # a sweep with more points is measured on every k-th of them
+SAMPLE_POINTS = 8192  # a sweep with more points is measured on every k-th of them
 
 
 @dataclass(frozen=True)
