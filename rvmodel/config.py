@@ -10,10 +10,13 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from rvdata.config import load_toml
 from rvdata.errors import ConfigError
+
+if TYPE_CHECKING:
+    from rvmodel.decode import DecodeConfig
 
 Fusion = Literal["incremental", "late", "early"]
 FUSIONS: tuple[str, ...] = get_args(Fusion)
@@ -273,6 +276,9 @@ class OptimConfig:
 _SECTIONS: dict[str, type] = {
     "model": ModelConfig, "loss": LossConfig, "data": DataConfig, "train": OptimConfig,
 }
+# Tables a training run ignores: ``[decode]`` is the evaluation's decoding (``rvmodel eval
+# --config``; ``decode_config`` below), so one file can state a model end to end (paper.toml).
+_OTHER_TABLES = ("decode",)
 
 
 @dataclass(frozen=True)
@@ -292,7 +298,7 @@ class TrainConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any], *, source: str = "config") -> TrainConfig:
-        unknown = set(d) - set(_SECTIONS)
+        unknown = set(d) - set(_SECTIONS) - set(_OTHER_TABLES)
         if unknown:
             raise ConfigError(f"{source}: unknown tables {sorted(unknown)}; known: {sorted(_SECTIONS)}")
         parts: dict[str, Any] = {}
@@ -329,3 +335,27 @@ class TrainConfig:
         if steps is not None:
             cfg = replace(cfg, train=replace(cfg.train, steps=steps))
         return cfg
+
+
+def decode_config(path: str | Path | None = None,
+                  overrides: dict[str, Any] | None = None) -> DecodeConfig:
+    """rvmodel.decode.DecodeConfig from a config file's ``[decode]`` table (no file or no
+    table: the defaults) with ``overrides`` (key -> value) on top; a ConfigError names the
+    file and the bad key."""
+    from rvmodel.decode import DecodeConfig
+
+    source = str(path) if path is not None else "decode"
+    raw = load_toml(path).get("decode", {}) if path is not None else {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: [decode] must be a table")
+    table = {**raw, **(overrides or {})}
+    known = {f.name for f in fields(DecodeConfig)}
+    bad = set(table) - known
+    if bad:
+        raise ConfigError(f"{source}: [decode] unknown keys {sorted(bad)}; known: {sorted(known)}")
+    try:
+        return DecodeConfig(**table)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{source}: [decode] {e}") from None
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
