@@ -140,10 +140,6 @@ class SensorSpec:
         """(highest, lowest) beam elevation."""
         return (self.elevations_deg[0], self.elevations_deg[-1])
 
-    @property
-    def num_rings(self) -> int:
-        return self.height
-
     def ring_to_row(self, rings: ArrayLike) -> NDArray[np.int64]:
         """(N,) rings as the driver numbers them (any numeric dtype; NaN = not recorded) ->
         (N,) rows, -1 where the ring is not recorded, not a whole number, or beyond H."""
