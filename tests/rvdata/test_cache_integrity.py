@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import pytest
 
 from rvdata import open_cache
 from rvdata.cache import list_committed_parts, validate_cache
+from rvdata.contract import FORMAT_VERSION
 from rvdata.errors import CorruptionError, SchemaError
 from tests.rvdata.cache_factories import assert_same_sample
 from tests.rvdata.test_cache import _parts, _write
@@ -78,7 +80,7 @@ def test_unknown_major_version_is_refused_naming_both(tmp_path):
     doc = json.loads(meta.read_text())
     doc["format_version"] = "4.0.0"
     meta.write_text(json.dumps(doc))
-    with pytest.raises(SchemaError, match=r"4\.0\.0.*3\.0\.0"):
+    with pytest.raises(SchemaError, match=rf"4\.0\.0.*{re.escape(FORMAT_VERSION)}"):
         open_cache(str(url))
     rep = validate_cache(str(url))
     assert not rep.ok
