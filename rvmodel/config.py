@@ -3,7 +3,9 @@
 A run's config is one TOML file with four tables, ``[model]``, ``[loss]``, ``[data]`` and
 ``[train]`` (see pipelines/configs/train-tiny.toml). Each table maps onto one frozen
 dataclass; ``TrainConfig.to_dict`` gives plain primitives only, so a checkpoint can hold it
-and still load with ``torch.load(..., weights_only=True)``.
+and still load with ``torch.load(..., weights_only=True)``. A fifth table, ``[decode]``,
+is the evaluation's decoding (``decode_config``, ``rvmodel eval --config``); training
+ignores it (pipelines/configs/paper.toml states the paper's model with all five).
 """
 
 from __future__ import annotations
