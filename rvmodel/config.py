@@ -346,7 +346,7 @@ def decode_config(path: str | Path | None = None,
     file and the bad key."""
     from rvmodel.decode import DecodeConfig
 
-    source = str(path) if path is not None else "decode"
+    source = str(path) if path is not None else "decode options"
     raw = load_toml(path).get("decode", {}) if path is not None else {}
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: [decode] must be a table")
