@@ -4,7 +4,7 @@ synthetic nuScenes-format dataset -> cache (parallel build) -> validate -> train
 RV-FuseNet -> evaluate -> pictures, then a summary of where everything is. Re-running it
 reuses what exists (the dataset, committed cache parts, a finished training run).
 
-    python -m pipelines.demo [--out demo_out] [--scenes 5] [--seconds 10] [--steps 2000]
+    python -m pipelines.demo [--out demo_out] [--scenes 5] [--seconds 10] [--steps 1000]
 """
 
 from __future__ import annotations
@@ -87,8 +87,9 @@ def run_demo(out: Path, *, scenes: int, seconds: float, steps: int, workers: int
     cfg = TrainConfig.from_toml(CONFIG_DIR / "train-tiny.toml").with_overrides(
         steps=steps, eval_every=max(1, steps // 4))  # learning_curve.png: 4 held-out points
     # Train on mini_train only: the headline is measured on mini_val, never trained on.
-    # Batch 2, not the recipe's 4: a batch-4 step of the tiny model costs ~180-345 ms on this
-    # project's 2-core CPU machines, so 2000 steps would take 6-11.5 min (docs/training.md).
+    # Batch 2 and 1000 steps, not the recipe's batch 4 and 2000 steps: `make demo` stays within
+    # 5 minutes on a 2-core CPU machine (a batch-2 step costs ~130 ms there), and the headline
+    # still shows detections and forecasts well below the zero-motion baseline (README: Results).
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, split=("mini_train",), batch_size=2))
     result = train(str(cache_url), run_dir, cfg, resume=(run_dir / "checkpoint.pt").exists(),
                    progress=_Bar("train"))
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("demo_out"))
     p.add_argument("--scenes", type=int, default=5)
     p.add_argument("--seconds", type=float, default=10.0)
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
