@@ -27,10 +27,11 @@ in FOV and range, that lost its cell) is laid out again, so that it keeps all it
 order, each as near its own column as that order allows. Sort the row's points by (exact
 column coordinate c = (theta + pi) / (2 pi) * W, point index) and cut the circle in the
 middle of the largest gap between consecutive c (unwrapping the points after it by + W):
-points j = 0..n-1, targets t_j = floor(c_j) - j. y = floor(f + 0.5) of f, the
-least-squares non-decreasing fit of t (isotonic regression, pool-adjacent-violators); the
-point's column is (clip(y_j, L, L + W - n) + j) mod W, where L = y_0 when y_{n-1} - y_0 <=
-W - n (the row fits around the circle as it is), else L = floor(median(y) - (W - n) / 2).
+points j = 0..n-1, targets t_j = floor(c_j) - j. y = floor(f + 1/2) of f, the
+least-squares non-decreasing fit of t (isotonic regression, pool adjacent violators, in
+exact integer arithmetic: ``isotonic_round``); the point's column is (clip(y_j, L, L + W -
+n) + j) mod W, where L = y_0 when y_{n-1} - y_0 <= W - n (the row fits around the circle
+as it is), else L = y_m - floor((W - n) / 2) with m = floor((n - 1) / 2) (the median).
 Where a row's columns already differ this leaves every point in its own column; a cluster
 of points in one column spreads over the free columns around it, the points between
 shifting along. A moved point keeps its own r / theta / phi. ``num_moved`` counts the
@@ -46,6 +47,7 @@ Notation: N: points, H x W: range image, P = H * W cells, n: filled cells.
 
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass
 from typing import cast
@@ -403,8 +405,6 @@ def _ordered_columns(
     """The ordered-columns rule (module docstring) on the winners in best_i (updated in
     place) -> whether a row was laid out again. All rows at once: one isotonic regression
     over the rows' targets, each row offset by 4 W so that no pool crosses rows."""
-    from scipy.optimize import isotonic_regression
-
     lost = keep.copy()
     lost[winners] = False
     if not lost.any():
@@ -449,20 +449,107 @@ def _ordered_columns(
     c2 = np.empty_like(coord)
     pts2[dest] = pts
     c2[dest] = unwrapped
-    band = np.repeat(np.arange(len(n), dtype=np.float64) * (4.0 * w), n)  # rows apart
-    target = np.floor(c2) - local + band
-    y = np.floor(isotonic_regression(target).x - band + 0.5)  # non-decreasing in each row
+    band = np.repeat(np.arange(len(n), dtype=np.int64) * (4 * w), n)  # rows apart
+    target = np.floor(c2).astype(np.int64) - local + band
+    y = isotonic_round(target) - band  # non-decreasing in each row
     # around the circle the columns must span at most W: y_last - y_first <= W - n; a row
     # whose fit spans more is clipped into the window of that width centred on its median
     span = w - n
     first, last, median = y[starts], y[ends], y[starts + (n - 1) // 2]
-    low = np.where(last - first <= span, first, np.floor(median - span / 2))
+    low = np.where(last - first <= span, first, median - span // 2)
     low_rep = np.repeat(low, n)
-    col = (np.clip(y, low_rep, low_rep + np.repeat(span, n)).astype(np.int64) + local) % w
+    col = (np.clip(y, low_rep, low_rep + np.repeat(span, n)) + local) % w
     occ = best_i[: h * w].reshape(h, w)  # a view: writes land in best_i
     occ[rows_done] = _NO_POINT
     occ[np.repeat(rows_done, n), col] = pts2
     return True
+
+
+def _pool_python(values: list[int], weights: list[int]) -> tuple[list[int], list[int]]:
+    """Pool adjacent violators over weighted runs of integers, exactly: per block its rounded
+    mean floor(S / n + 1/2) = (2 S + n) // (2 n) and how many runs it pooled."""
+    sums: list[int] = []
+    sizes: list[int] = []
+    runs: list[int] = []
+    for value, weight in zip(values, weights, strict=True):
+        total, size, count = value * weight, weight, 1
+        while sums and sums[-1] * size > total * sizes[-1]:  # the block before has the larger mean
+            total += sums.pop()
+            size += sizes.pop()
+            count += runs.pop()
+        sums.append(total)
+        sizes.append(size)
+        runs.append(count)
+    return [(2 * t + n) // (2 * n) for t, n in zip(sums, sizes, strict=True)], runs
+
+
+def _pool_arrays(values: NDArray[np.int64], weights: NDArray[np.int64],
+                 out_mean: NDArray[np.int64], out_runs: NDArray[np.int64]) -> int:
+    """_pool_python on arrays, the same integer arithmetic (for numba) -> number of blocks."""
+    sums = np.empty(len(values), np.int64)
+    sizes = np.empty(len(values), np.int64)
+    top = 0
+    for i in range(len(values)):
+        total = values[i] * weights[i]
+        size = weights[i]
+        count = 1
+        while top > 0 and sums[top - 1] * size > total * sizes[top - 1]:
+            top -= 1
+            total += sums[top]
+            size += sizes[top]
+            count += out_runs[top]
+        sums[top] = total
+        sizes[top] = size
+        out_runs[top] = count
+        top += 1
+    for k in range(top):
+        out_mean[k] = (2 * sums[k] + sizes[k]) // (2 * sizes[k])
+    return top
+
+
+_POOL_COMPILED: list = []  # [the numba-compiled _pool_arrays] or [None], made on first use
+
+
+def _compiled_pool() -> object | None:
+    if not _POOL_COMPILED:
+        fn = None
+        if os.environ.get("RVDATA_NUMBA", "1") != "0":
+            try:
+                import numba
+
+                caches: tuple[bool, ...] = (True, False)
+            except ImportError:  # the ``fast`` extra is not installed: the Python loop
+                caches = ()
+            for cache in caches:
+                try:  # cached beside this file; without a writable place for it, uncached
+                    fn = numba.njit(cache=cache, nogil=True)(_pool_arrays)
+                    break
+                except RuntimeError:
+                    continue
+        _POOL_COMPILED.append(fn)
+    return _POOL_COMPILED[0]
+
+
+def isotonic_round(values: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(n,) integers -> (n,) floor(f + 1/2) of f, their least-squares non-decreasing fit
+    (pool adjacent violators), in exact integer arithmetic: the same on any machine, with or
+    without numba. Runs of equal values enter as one weighted block (the ordered rule's
+    targets are constant between a row's free columns and its collisions)."""
+    v = np.asarray(values, np.int64)
+    if len(v) == 0:
+        return v.copy()
+    starts = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])
+    weights = np.diff(np.r_[starts, len(v)]).astype(np.int64)
+    compiled = _compiled_pool()
+    if compiled is not None:
+        means = np.empty(len(starts), np.int64)
+        runs = np.empty(len(starts), np.int64)
+        top = compiled(v[starts], weights, means, runs)  # type: ignore[operator]
+        means, runs = means[:top], runs[:top]
+    else:
+        m, r = _pool_python(v[starts].tolist(), weights.tolist())
+        means, runs = np.asarray(m, np.int64), np.asarray(r, np.int64)
+    return np.repeat(np.repeat(means, runs), weights)
 
 
 def project(

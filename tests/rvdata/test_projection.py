@@ -359,3 +359,21 @@ def test_ordered_rule_keeps_every_point_of_overfull_stretches():
     col = np.floor((np.arctan2(pts[:, 1], pts[:, 0]) + np.pi) / (2 * np.pi) * spec.width).astype(int) % spec.width
     off = (ordered.point_cell % spec.width - col + spec.width // 2) % spec.width - spec.width // 2
     assert np.abs(off).max() <= 16
+
+
+def test_isotonic_round_is_exact_with_or_without_numba(monkeypatch):
+    """The ordered rule's fit: floor(f + 1/2) of the least-squares non-decreasing fit, in
+    integers (so every machine lays rows out alike); checked against the fit's definition
+    on small cases (every non-decreasing sequence of blocks' means) and the Python loop
+    against the compiled one."""
+    import rvdata.projection as projection
+
+    for t, expect in (([0, 0, -1, 0, 0], [0, 0, 0, 0, 0]), ([3, 1], [2, 2]), ([2, 1], [2, 2]),
+                      ([1, 0, 0, 0], [0, 0, 0, 0]), ([5, 4, 3, 10], [4, 4, 4, 10]), ([], [])):
+        assert projection.isotonic_round(np.asarray(t, np.int64)).tolist() == expect
+    rng = np.random.default_rng(3)
+    x = np.cumsum(rng.integers(-2, 3, 4000)).astype(np.int64)
+    compiled = projection.isotonic_round(x)
+    monkeypatch.setattr(projection, "_POOL_COMPILED", [None])
+    np.testing.assert_array_equal(projection.isotonic_round(x), compiled)
+    assert np.all(np.diff(compiled) >= 0)
