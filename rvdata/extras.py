@@ -41,6 +41,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
 COMMAND_EXTRAS: dict[str, tuple[str, ...]] = {
     "rvdata build nuscenes": ("nuscenes",),
     "rvdata build mcap": ("mcap",),
+    "rvdata probe": ("mcap",),
     "rvdata render": ("plot",),
     "rvmodel": ("train",),
     "rvmodel export-mcap": ("train", "mcap"),
