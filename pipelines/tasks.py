@@ -233,11 +233,13 @@ def _no_samples_error(plan: ScenePlan, stats: Any, config: Any = None) -> InputE
     too short for K says so (rvdata.frames.too_short)."""
     from rvdata.frames import too_short
 
-    short = too_short(plan, config) if config is not None else None
-    if short is not None:
-        return InputError(f"{short}; nothing was committed", path=bad_path(plan), scene=plan.scene)
     bad = dict(plan.bad_sweeps)
     first = f"; e.g. sweep {min(bad)}: {bad[min(bad)]}" if bad else ""
+    short = too_short(plan, config) if config is not None else None
+    if short is not None:
+        unusable = f" ({len(bad)} of {len(plan.sweep_paths)} sweeps unusable{first})" if bad else ""
+        return InputError(f"no frame of this scene could be built: {short}{unusable}; nothing was "
+                          "committed", path=bad_path(plan), scene=plan.scene)
     counters = _stats_dict(stats)
     why = ", ".join(f"{k.removeprefix('skipped_')} {v}" for k, v in counters.items()
                     if k.startswith("skipped_") and v)

@@ -134,7 +134,7 @@ def _tf_only(src: Path, tmp_path: Path) -> Path:
 
 def test_the_units_own_metadata_in_the_log_is_found_fitted_and_saved(tmp_path: Path) -> None:
     """ouster-ros latches the unit's metadata JSON on /ouster/metadata: the probe fits it like
-    the built-ins (it fits; the nominal os1_128 table does not fit this unit), saves it, and
+    the built-ins (it fits better than the nominal os1_128 table and comes first), saves it, and
     the build command names the saved file."""
     cal = Path(__file__).resolve().parents[1] / "data" / "sensors" / "os1_128_metadata.json"
     sim = simulate_scene(0, config=SynthConfig(seconds=0.1, seed=3, sensor=str(cal), sweep_hz=10.0,
@@ -149,5 +149,8 @@ def test_the_units_own_metadata_in_the_log_is_found_fitted_and_saved(tmp_path: P
     fits = {f.name: f for f in report.clouds[0].fits}
     assert fits[name].fits
     assert fits[name].mean_abs_error_deg < 0.01
-    assert not fits["os1_128"].fits
+    # The nominal table is within the ring check's tolerance (max(beam gap, 1 deg)) of this
+    # unit, but the unit's own file fits it better and is proposed first.
+    assert fits[name].mean_abs_error_deg < fits["os1_128"].mean_abs_error_deg
+    assert report.clouds[0].fits[0].name == name
     assert f"--sensor {saved}" in report.command

@@ -27,7 +27,10 @@ from tests.fixtures.cache import make_cache, real_samples
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "pipelines" / "configs" / "train-tiny.toml"
-OVERFIT_STEPS = 250
+# 300 steps: on the samples of the jittered synthetic sweeps with ordered native columns
+# (rvcache 3.1) 250 steps reached AP_0.7 0.887 and L2 at 3 s 0.68 m, 300 steps 0.95 and 0.36 m,
+# 400 steps 0.95 and 0.35 m (2026-12-25, `pytest tests/rvmodel/test_overfit.py -rP`).
+OVERFIT_STEPS = 300
 MIN_AP_07 = 0.9
 MAX_L2_3S_M = 0.5
 
@@ -74,7 +77,7 @@ def test_tiny_model_memorises_four_samples(four_samples: tuple[str, float], tmp_
     got = {"ap": m["ap"], "l2_m": m["l2_m"], "zero_motion_m": m["l2_zero_motion_m"]}
     print("memorised:", got)  # in the log of every run (pytest -s or -rP), not only on failure
     # The guard asks AP_0.7 >= 0.9 and L2 at 3 s <= 0.5 m. Measured 2026-12-24 (commit a2f5479,
-    # one core, a training job on the other): 250 steps reach AP_0.7 1.00 and L2 at 3 s 0.33 m
+    # rvcache 3.0 samples, one core): 250 steps reached AP_0.7 1.00 and L2 at 3 s 0.33 m
     # in 57 s; 200 steps reach AP_0.7 0.92 and 0.48 m, too close to the 0.5 m for other CPUs'
     # rounding. With the recipe's motion prior 200 steps reach AP_0.7 0.95 but L2 0.81 m
     # (300 steps: 0.89 / 0.57 m), so the guard leaves the prior out; the prior's own tests are in
