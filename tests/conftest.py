@@ -17,3 +17,21 @@ pytest_plugins = [
     "tests.fixtures.ray",
     "tests.fixtures.faults",
 ]
+
+
+# The longest test files first: pytest-xdist (`make test`) hands out whole files in this order,
+# so that no worker is left alone with a long one at the end.
+LONGEST_FIRST = (
+    "tests/rvmodel/test_overfit.py",
+    "tests/test_readme_tour.py",
+    "tests/pipelines/test_build.py",
+    "tests/rvdata/test_fuzz_cache.py",
+    "tests/rvdata/test_cache_tables.py",
+    "tests/rvmodel/test_train.py",
+    "tests/pipelines/test_build_damaged.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):  # type: ignore[no-untyped-def]
+    rank = {path: i for i, path in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))

@@ -75,6 +75,7 @@ def test_build_through_faults_equals_a_fault_free_build(
         assert all(np.array_equal(a[k], b[k]) for k in b), i
 
 
+@pytest.mark.slow  # the build through the same faults is in the default suite
 def test_training_stream_through_faults_equals_a_fault_free_stream(
     faulty_s3: FaultyS3, s3_server: S3Server, clean_build: Any,
 ) -> None:

@@ -407,6 +407,7 @@ def test_named_damage_reads_correctly_or_fails_in_one_line(pristine, tmp_path):
     assert not wrong, "\n".join(wrong)
 
 
+@pytest.mark.slow  # random cases; the named damage cases are in the default suite
 def test_random_damage_default(pristine, tmp_path):
     cases = [(f"random{i}", _random_mutation(i)) for i in range(10)]
     cases += [(f"structured{i}", _random_structured(i)) for i in range(10)]

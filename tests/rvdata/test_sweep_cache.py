@@ -100,6 +100,7 @@ def test_read_many_writes_into_given_slots(tiny_cache):
         cache.read_many([0, 1], out=slots[:1])
 
 
+@pytest.mark.slow  # the local-store tests of the kept rows are in the default suite
 def test_kept_rows_on_an_object_store(tiny_cache, s3_server, s3_url):
     """read_many on S3 with kept rows: the prefetch skips kept rows; samples unchanged."""
     so = dict(s3_server.storage_options)

@@ -54,7 +54,7 @@ class _Counting(StreamLoader):
             leases.received = counting  # type: ignore[method-assign]
 
 
-@pytest.mark.parametrize(("batch", "crop", "online", "mp"), [(1, 0, 0, None), (2, 64, 1, None), (1, 0, 0, "spawn")])
+@pytest.mark.parametrize(("batch", "crop", "online", "mp"), [(1, 0, 0, None), (2, 64, 1, None), pytest.param(1, 0, 0, "spawn", marks=pytest.mark.slow)])
 def test_reused_buffers_give_the_batches_of_fresh_ones(tiny_cache: Any, batch: int, crop: int, online: int,
                                                        mp: str | None) -> None:
     """Against the same stream read in-process (fresh arrays, no worker): direct reads,

@@ -156,6 +156,7 @@ def _ddp_worker(rank: int, world: int, port: int, cache_url: str, out: str) -> N
     train(cache_url, out, replace(cfg, data=replace(cfg.data, batch_size=1)))
 
 
+@pytest.mark.slow  # two processes; the one-process learning curve tests are in the default suite
 def test_ddp_rank_0_evaluates(cache_url: str, tmp_path: Path) -> None:
     """Two gloo ranks: the run finishes (the other rank waits for rank 0's evaluation), and the
     last held-out row is what `rvmodel eval` measures on the final checkpoint."""

@@ -97,6 +97,7 @@ def test_ema_weights_are_the_polyak_average_and_resume(cache_url: str, tmp_path:
         torch.testing.assert_close(resumed["ema"][k], state["ema"][k], rtol=0, atol=0)
 
 
+@pytest.mark.slow  # a SIGKILLed subprocess; the in-process stop/resume test is in the default suite
 def test_killed_run_resumes_to_the_same_curve(cache_url: str, tmp_path: Path) -> None:
     """SIGKILL a `rvmodel train` process after its first checkpoint, resume, compare."""
     cfg_path = tmp_path / "cfg.toml"
