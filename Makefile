@@ -4,8 +4,8 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
-# The suite runs on every core (pytest-xdist, a test file per worker at a time); `make test
-# JOBS=0` runs it in one process.
+# The suite runs on every core (pytest-xdist; an idle worker takes tests from a busy one's
+# queue); `make test JOBS=0` runs it in one process.
 JOBS ?= auto
 STAMP := $(VENV)/.installed-stamp
 
@@ -24,12 +24,12 @@ demo: $(STAMP)
 	$(PY) -m pipelines.demo
 
 test: $(STAMP)
-	$(PY) -m pytest -n $(JOBS) --dist loadfile
+	$(PY) -m pytest -n $(JOBS) --dist worksteal
 
 # The default suite and the slow one (marked slow: whole experiments, external clusters, long
 # fuzz and exit loops), in one run, so neither rots.
 test-all: $(STAMP)
-	$(PY) -m pytest -n $(JOBS) --dist loadfile -m 'not gpu'
+	$(PY) -m pytest -n $(JOBS) --dist worksteal -m 'not gpu'
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check rvdata rvmodel pipelines tests bench

@@ -19,8 +19,8 @@ pytest_plugins = [
 ]
 
 
-# The longest test files first: pytest-xdist (`make test`) hands out whole files in this order,
-# so that no worker is left alone with a long one at the end.
+# The longest test files first: pytest-xdist (`make test`) hands out tests in this order, so
+# that no worker is left alone with a long one at the end.
 LONGEST_FIRST = (
     "tests/rvmodel/test_overfit.py",
     "tests/test_readme_tour.py",

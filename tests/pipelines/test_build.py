@@ -117,6 +117,7 @@ def test_workers_never_import_the_devkit(tiny_nuscenes: Any, tmp_path: Path) -> 
     assert result.worker_pid != os.getpid()
 
 
+@pytest.mark.slow  # Ray builds in the default suite: test_build_engines, test_build_s3
 def test_ray_build_equals_pool_build(
     ray_cluster: str, pool_build: Built, tiny_nuscenes: Any, tmp_path: Path
 ) -> None:

@@ -89,6 +89,8 @@ def _attrs(url: str) -> dict[str, Any]:
     return json.loads((group / "zarr.json").read_text())["attributes"]["rvcache"]
 
 
+@pytest.mark.parametrize("backend", ["local", "memory", pytest.param("s3", marks=pytest.mark.slow)],
+                         indirect=True)  # S3 reads of every key: test_cache's roundtrip
 def test_consecutive_frames_store_each_sweep_once_and_read_bit_for_bit(backend):  # noqa: F811
     url, so = backend
     frames = _scene(6)

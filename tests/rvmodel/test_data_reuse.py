@@ -167,6 +167,7 @@ def test_a_held_batch_is_never_overwritten(tiny_cache: Any) -> None:
     assert leases.release_dead() == 0
 
 
+@pytest.mark.slow  # the reused-buffer batches are compared with fresh ones in the default suite
 def test_streams_with_and_without_reuse_agree(tiny_cache: Any) -> None:
     """Same batches in the same order with two workers, reused buffers or fresh ones, and
     in-process; online-augmented variants included."""
