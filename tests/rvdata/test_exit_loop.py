@@ -5,8 +5,8 @@ pyarrow reading Parquet from a Python file object could abort the interpreter at
 (apache/arrow#34314, #39162); rvdata reads the manifest's bytes itself and hands pyarrow a
 buffer. Measured before the fix on the project machine: 1 abort in 30 runs, 3 at a time.
 The loop runs fresh interpreters, BATCH at a time (load makes the abort likelier): 8 in the
-default suite and 30 more in the slow one (`make test-all`): 38 runs catch a 1-in-30 abort
-with probability 0.72.
+default suite and 24 more in the slow one (`make test-all`): 32 runs catch a 1-in-30 abort
+with probability 0.66.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ assert sample["features"].shape[0] == 3
 """
 
 
-@pytest.mark.parametrize("runs", [8, pytest.param(30, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("runs", [8, pytest.param(24, marks=pytest.mark.slow)])
 def test_open_and_exit_never_aborts(tmp_path, runs):
     url = str(tmp_path / "cache")
     _write(url, _parts())

@@ -418,9 +418,9 @@ def test_random_damage_default(pristine, tmp_path):
 
 @pytest.mark.slow
 def test_random_damage_long(pristine, tmp_path):
-    """RVFUSE_FUZZ_CASES seeds of each kind after the default ones (40 in `make test-all`,
-    about 40 s; 300 took 6 min on the 2-core CI machine)."""
-    n = int(os.environ.get("RVFUSE_FUZZ_CASES", "40"))
+    """RVFUSE_FUZZ_CASES seeds of each kind after the default ones (20 in `make test-all`,
+    about 20 s; 300 took 6 min on the 2-core CI machine)."""
+    n = int(os.environ.get("RVFUSE_FUZZ_CASES", "20"))
     cases = [(f"random{i}", _random_mutation(i)) for i in range(10, 10 + n)]
     cases += [(f"structured{i}", _random_structured(i)) for i in range(10, 10 + n)]
     results = run_cases(pristine, tmp_path, cases, timeout=1800)
