@@ -27,9 +27,9 @@ test: $(STAMP)
 	$(PY) -m pytest -n $(JOBS) --dist worksteal
 
 # The default suite and the slow one (marked slow: whole experiments, external clusters, long
-# fuzz and exit loops), in one run, so neither rots; the tests that start Ray share a worker.
+# fuzz and exit loops), in one run, so neither rots.
 test-all: $(STAMP)
-	$(PY) -m pytest -n $(JOBS) --dist loadgroup -m 'not gpu'
+	$(PY) -m pytest -n $(JOBS) --dist worksteal -m 'not gpu'
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check rvdata rvmodel pipelines tests bench

@@ -33,14 +33,5 @@ LONGEST_FIRST = (
 
 
 def pytest_collection_modifyitems(config, items):  # type: ignore[no-untyped-def]
-    import pytest
-
     rank = {path: i for i, path in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
-    # Ray's clusters (the in-process one and the external two-node one) on one xdist worker,
-    # one after the other: a `ray start` node joining beside another worker's Ray did not
-    # register in 120 s. `make test-all` distributes with --dist loadgroup, which keeps them
-    # together.
-    for item in items:
-        if {"ray_cluster", "external_ray_cluster"} & set(getattr(item, "fixturenames", ())):
-            item.add_marker(pytest.mark.xdist_group("ray"))
