@@ -16,7 +16,7 @@ MAIN_PY=$PWD/.venv/bin/python
 unset PYTHONPATH  # each venv sees only what it installed
 BASE_PY=${PYTHON:-python3}
 work=$(mktemp -d)
-trap 'kill $(jobs -p) 2>/dev/null; rm -rf "$work"' EXIT
+trap 'kill $(jobs -p) 2>/dev/null || true; rm -rf "$work"' EXIT  # a job that already ended: kill fails, errexit must not stop the clean-up
 start=$(date +%s)
 step() { echo "reader check: $* ($(($(date +%s) - start)) s)"; }
 quiet() { "$@" >"$work/log.txt" 2>&1 || { cat "$work/log.txt" >&2; return 1; }; }  # its output on failure
