@@ -32,6 +32,7 @@ def _group(out: Path, part: str) -> Path:
     return out / marker["group"]
 
 
+@pytest.mark.slow  # rebuilds twice; hostile markers and lost shards are in the default suite
 def test_lost_part_data_is_reconverted_or_refused(tiny_nuscenes: Any, tmp_path: Path) -> None:
     first, second = tiny_nuscenes.scene_names
     out = tmp_path / "cache"

@@ -48,6 +48,7 @@ def _argv(ds: SynthSummary, out: Path) -> list[str]:
             "--out", str(out), "--workers", "1", "--quiet"]
 
 
+@pytest.mark.slow  # a whole build and rerun; the manifest's disk-full case is in the default suite
 def test_disk_full_stops_the_build_in_one_line_and_rerun_equals_clean(
     small: SynthSummary, disk: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
